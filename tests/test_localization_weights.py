@@ -103,10 +103,21 @@ def test_likelihood_prefers_true_pose_over_offsets(block_map):
 
 
 def test_orientation_likelihood_wraps_the_angle(block_map):
+    allowance = FilterParams().orientation.bias_allowance_rad
     pf = _filter_with_particles(block_map, [(0, 0, math.pi - 0.1), (0, 0, 0.0)])
     pf.weight_orientation(-math.pi + 0.1)
-    assert pf.logw[0] == pytest.approx(-0.5 * (0.2 / 0.4) ** 2, rel=1e-9)
-    assert pf.logw[1] == pytest.approx(-0.5 * ((math.pi - 0.1) / 0.4) ** 2, rel=1e-9)
+    assert pf.logw[0] == pytest.approx(-0.5 * ((0.2 - allowance) / 0.4) ** 2, rel=1e-9)
+    assert pf.logw[1] == pytest.approx(-0.5 * ((math.pi - 0.1 - allowance) / 0.4) ** 2, rel=1e-9)
+
+
+def test_orientation_likelihood_ignores_differences_within_the_bias_allowance(block_map):
+    """A constant IMU offset of a few degrees must not pull the cloud on every frame."""
+    allowance = FilterParams().orientation.bias_allowance_rad
+    pf = _filter_with_particles(block_map, [(0, 0, 0.0), (0, 0, 0.9 * allowance),
+                                            (0, 0, -0.9 * allowance), (0, 0, 1.5 * allowance)])
+    pf.weight_orientation(0.0)
+    assert list(pf.logw[:3]) == [0.0, 0.0, 0.0]
+    assert pf.logw[3] == pytest.approx(-0.5 * (0.5 * allowance / 0.4) ** 2, rel=1e-9)
 
 
 def test_log_domain_weights_do_not_underflow():
@@ -212,3 +223,15 @@ def test_a_competing_hypothesis_with_real_weight_vetoes_convergence():
     assert not resampling.is_converged(x, y, th, w, Convergence(tail_mass=0.005))
     w2 = np.where(np.arange(len(x)) < 5000, 0.999, 0.001)
     assert resampling.is_converged(x, y, th, w2 / w2.sum(), Convergence(tail_mass=0.005))
+
+
+def test_converged_cloud_resamples_to_the_lower_floor(block_map):
+    """The 5000-particle floor protects competing hypotheses; a converged cloud drops to 1000."""
+    params = FilterParams()
+    pf = ParticleFilter(block_map, params, np.random.default_rng(3))
+    cx, cy = block_map.xy_m.mean(axis=0) + np.array([0.0, 5.0])
+    pf.initialize(StartArea(cx, cy, 0.2, 0.2, 0.0, 1.0, 0.05, False), n_particles=50000)
+    assert pf.check_convergence()
+    pf.resample()
+    assert pf.n_particles == params.resampling.min_particles_converged
+    assert params.resampling.min_particles_converged < params.resampling.min_particles

@@ -50,6 +50,7 @@ def run_filter_bench(orchard_map: OrchardMap, n_particles: int, steps: int, seed
     rng = np.random.default_rng(seed)
     base = FilterParams()
     params = replace(base, resampling=replace(base.resampling, min_particles=n_particles,
+                                              min_particles_converged=n_particles,
                                               max_particles=n_particles))
     pf = ParticleFilter(orchard_map, params, rng)
     centre, heading, obs_xy, obs_w, obs_post = _beside_pose_and_observations(orchard_map)

@@ -154,7 +154,8 @@ class ParticleFilter:
     def weight_orientation(self, heading_rad: float) -> None:
         op = self.params.orientation
         if op.enabled:
-            kernels.orientation_loglik(self.th, float(heading_rad), 1.0 / op.heading_sd_rad ** 2, self.logw)
+            kernels.orientation_loglik(self.th, float(heading_rad), 1.0 / op.heading_sd_rad ** 2,
+                                       op.bias_allowance_rad, self.logw)
 
     def weights(self) -> np.ndarray:
         """Normalised weights (float64, sum 1)."""
@@ -171,7 +172,7 @@ class ParticleFilter:
         """KLD-sized systematic resampling; weights become uniform."""
         w = self.weights() if w is None else w
         state, self.last_kld_bins = resampling.resample(self.state, w, self.params.resampling, self.rng,
-                                                        masses)
+                                                        masses, converged=self.converged)
         self._set_state(state)
         self.logw = np.zeros(len(self.x))
 

@@ -170,10 +170,13 @@ def trunk_loglik(x, y, th, cos_th, sin_th, obs_x, obs_y, obs_w, obs_is_post,
 
 
 @nb.njit(cache=True, fastmath=True)
-def orientation_loglik(th, heading_rad, inv_var, out_logw):
+def orientation_loglik(th, heading_rad, inv_var, allowance_rad, out_logw):
+    """Gaussian on the heading difference beyond a dead zone of +/- allowance_rad (the IMU's
+    unknown constant offset), so a biased IMU is not pulled on every frame."""
     for p in range(th.shape[0]):
-        d = _wrap(heading_rad - th[p])
-        out_logw[p] -= 0.5 * d * d * inv_var
+        d = abs(_wrap(heading_rad - th[p])) - allowance_rad
+        if d > 0.0:
+            out_logw[p] -= 0.5 * d * d * inv_var
 
 
 @nb.njit(cache=True, fastmath=True, error_model="numpy")

@@ -81,7 +81,7 @@ class TrunkLikelihood:
     # Exponent on each frame's trunk likelihood. A trunk stays in view for ~30 frames and its
     # width and mapping errors persist across them; counting every frame as independent
     # evidence makes the filter overconfident and it collapses onto aliases.
-    frame_tempering: float = 0.10
+    frame_tempering: float = 0.15
     # Negative evidence: a mapped trunk in view with no detection costs log(1 - detection_prob).
     negative_evidence: bool = True
     detection_prob: float = 0.75
@@ -109,9 +109,18 @@ class CameraView:
 
 @dataclass(frozen=True)
 class OrientationLikelihood:
-    """IMU heading likelihood (the paper's lenient sigma)."""
+    """IMU heading likelihood: the paper's lenient sigma beyond a bias allowance.
+
+    The IMU's absolute yaw carries a constant offset (heading reference, mounting) of a few
+    degrees that is the same in every frame. Weighting on it 10-15 times a second as if its
+    errors were independent drags the whole cloud onto the biased heading: the true pose then
+    explains the trunks worse than a shifted alias, and where no trunk is in view the estimate
+    crabs sideways. So differences within +/- `bias_allowance_rad` cost nothing; beyond it the
+    Gaussian with the paper's sigma still rejects the opposite direction and gross errors.
+    """
 
     heading_sd_rad: float = 0.4
+    bias_allowance_rad: float = math.radians(6.0)
     enabled: bool = True
 
 
@@ -123,7 +132,11 @@ class Resampling:
     bin_heading_rad: float = math.radians(10.0)
     kld_epsilon: float = 0.02
     kld_delta: float = 0.05
-    min_particles: int = 1000
+    # Floors on the resampled set. While the cloud is still multimodal, a KLD size of ~1000 leaves a
+    # minority hypothesis (often the true one) a few dozen particles and resampling noise can
+    # end it; once one cluster holds the weight, 1000 track it well.
+    min_particles: int = 5000
+    min_particles_converged: int = 1000
     max_particles: int = 400_000
     # Resample only when the effective sample size falls below this fraction of N: resampling
     # every frame throws away competing hypotheses by sampling noise alone.

@@ -36,18 +36,20 @@ def kld_bin_masses(x, y, th, weights, cfg: Resampling) -> np.ndarray:
 
 
 def resample(state: np.ndarray, weights: np.ndarray, cfg: Resampling, rng: np.random.Generator,
-             masses: np.ndarray | None = None):
+             masses: np.ndarray | None = None, converged: bool = False):
     """KLD-size the next set from the weighted one, then draw it by systematic resampling.
 
     `state` is the (rows, N) particle array whose first three rows are x, y, heading.
     k = the bins a resample of the current size would occupy: those holding >= 1/N of the mass.
+    The size is floored at `min_particles`, or `min_particles_converged` once converged.
     Returns (new state, k).
     """
     if masses is None:
         masses = kld_bin_masses(state[0], state[1], state[2], weights, cfg)
     k = int(np.count_nonzero(masses >= 1.0 / state.shape[1]))
     n = kld_sample_size(k, cfg.kld_epsilon, cfg.kld_delta)
-    n = int(min(max(n, cfg.min_particles), cfg.max_particles))
+    floor = cfg.min_particles_converged if converged else cfg.min_particles
+    n = int(min(max(n, floor), cfg.max_particles))
     return kernels.systematic_resample_state(state, weights, n, float(rng.random())), k
 
 
