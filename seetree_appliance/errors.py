@@ -54,3 +54,18 @@ class ConfigError(SeeTreeError):
 
 class DataError(SeeTreeError):
     """Input data (a recording, a cached run, a regimen CSV) that cannot be used."""
+
+
+class ModelError(SeeTreeError):
+    """A segmentation model file that is missing, not ONNX, or has outputs no decoder reads."""
+
+    def __init__(self, path: str, problem: str, *, hint: str = "") -> None:
+        message = f"model file {path}: {problem}."
+        if hint:
+            message += f" {hint}"
+        super().__init__(message)
+        self.path = path
+
+
+class FrameError(SeeTreeError):
+    """A camera frame the segmenter cannot use (empty, truncated, wrong channels or dtype)."""
