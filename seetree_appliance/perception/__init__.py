@@ -1,7 +1,7 @@
 """Perception: camera frames -> trunk and post detections (docs/perception.md).
 
-Today this is the ONNX segmenter (`segmenter.py`); the trunk-width operations and the camera
-model come later. No threads, devices or I/O beyond reading the model file.
+The ONNX segmenter (`segmenter.py`) and the trunk-width pipeline with the camera model
+(`width/`). No threads, devices or I/O beyond reading the model file.
 """
 
 from seetree_appliance.perception.detection import Detection
