@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "seetree_appliance.cli.demo_cmd",
     "seetree_appliance.cli.calibrate_cmd",
     "seetree_appliance.cli.perceive_cmd",
+    "seetree_appliance.cli.width_cmd",
 )
 
 
