@@ -235,3 +235,19 @@ def test_converged_cloud_resamples_to_the_lower_floor(block_map):
     pf.resample()
     assert pf.n_particles == params.resampling.min_particles_converged
     assert params.resampling.min_particles_converged < params.resampling.min_particles
+
+
+def test_converged_estimate_ignores_the_far_tail(block_map):
+    """The convergence test tolerates tail_mass of the weight elsewhere; the estimate must not
+    average those stragglers in (they pulled it up to half a metre off the right trunks)."""
+    rng = np.random.default_rng(5)
+    cx, cy = block_map.xy_m.mean(axis=0) + np.array([0.3, 1.3])
+    core = [(cx + dx, cy + dy, 0.02) for dx, dy in rng.normal(0.0, 0.05, (990, 2))]
+    tail = [(cx + 40.0, cy + 25.0, 0.0)] * 8  # 0.8 % of the particles (tail_mass is 1 %), 47 m away
+    pf = _filter_with_particles(block_map, core + tail)
+    assert pf.check_convergence()
+    est = pf.estimate()
+    assert est.converged
+    assert math.hypot(est.x_m - cx, est.y_m - cy) < 0.02
+    # All particles' mean is 0.38 m off: what the estimate used to report.
+    assert math.hypot(np.mean(pf.x) - cx, np.mean(pf.y) - cy) > 0.3

@@ -202,13 +202,20 @@ class ParticleFilter:
 
     # -- estimate ---------------------------------------------------------------------------
     def estimate(self) -> Estimate:
-        """Mean of the densest cluster (all particles once converged), with its spread."""
+        """Weighted mean of the converged core (the densest cluster before convergence), with
+        its spread.
+
+        The convergence test lets up to `tail_mass` of the weight lie outside the core. Those
+        stragglers can be tens of metres away, so averaging all particles pulled the estimate
+        by up to half a metre off a cloud sitting on the right trunks.
+        """
         x, y, th = self.x, self.y, self.th
-        if not self.converged and len(x) > 0:
-            sel = self._densest_cluster()
-            x, y, th = x[sel], y[sel], th[sel]
-        w = kernels.normalized_weights(self.logw) if len(self.logw) == len(x) else None
-        if w is not None:
+        w = kernels.normalized_weights(self.logw) if len(self.logw) == len(x) else np.full(len(x), 1.0 / max(len(x), 1))
+        if len(x) > 0:
+            sel = self._core_cluster(w) if self.converged else self._densest_cluster()
+            x, y, th, w = x[sel], y[sel], th[sel], w[sel]
+        if len(w) and w.sum() > 0:
+            w = w / w.sum()
             mx, my = float(np.dot(w, x)), float(np.dot(w, y))
         else:
             mx, my = float(np.mean(x)), float(np.mean(y))
@@ -224,6 +231,13 @@ class ParticleFilter:
             along = float(self.map.row_axes[obj.row].along_m(np.array([[mx, my]]))[0])
         return Estimate(mx, my, mh, float(np.std(x)), float(np.std(y)), sdh, self.converged,
                         self.n_particles, row, tree_id, along)
+
+    def _core_cluster(self, w: np.ndarray) -> np.ndarray:
+        """Particles in the bins that hold (1 - tail_mass) of the weight: the converged cluster."""
+        cfg = self.params.convergence
+        cells = resampling.core_cells(self.x, self.y, self.th, w, cfg)
+        sel = resampling.in_cells(self.x, self.y, self.th, cells, cfg) if len(cells) else np.zeros(len(w), bool)
+        return sel if sel.any() else np.ones(len(self.x), bool)
 
     def _densest_cluster(self) -> np.ndarray:
         """Particles within 1 m and 30 degrees of the heaviest convergence bin."""

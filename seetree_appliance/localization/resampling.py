@@ -109,6 +109,18 @@ def could_be_converged(kld_masses: np.ndarray, kld_cfg: Resampling, cfg: Converg
     return float(top.sum()) >= (1.0 - cfg.tail_mass) * float(kld_masses.sum()) * (1.0 - 1e-9)
 
 
+def in_cells(x, y, th, cells: np.ndarray, cfg: Convergence) -> np.ndarray:
+    """Boolean mask of the particles whose convergence bin is one of `cells` (K, 3)."""
+    nl = n_heading_bins(cfg.bin_heading_rad)
+    i = np.floor(np.asarray(x) / cfg.bin_xy_m).astype(np.int64)
+    j = np.floor(np.asarray(y) / cfg.bin_xy_m).astype(np.int64)
+    l = np.floor((np.asarray(th) + math.pi) * nl / (2 * math.pi)).astype(np.int64) % nl
+    # One int64 key per bin; the offsets keep negative indices apart (maps span < 1e6 bins).
+    def key(a, b, c):
+        return ((a + 1_000_000) * 2_000_003 + (b + 1_000_000)) * nl + c
+    return np.isin(key(i, j, l), key(cells[:, 0], cells[:, 1], cells[:, 2]))
+
+
 def is_converged(x, y, th, weights, cfg: Convergence) -> bool:
     """The weight's core is one connected cluster of no more than cfg.max_bins bins."""
     cells = core_cells(x, y, th, weights, cfg)
