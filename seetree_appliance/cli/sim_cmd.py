@@ -1,4 +1,5 @@
-"""`seetree sim`: the simulator's configuration and self-checks (argument parsing and printing only)."""
+"""`seetree sim`: the simulator's configuration, self-checks, rendered data sets and the render
+benchmark (argument parsing and printing only)."""
 
 from __future__ import annotations
 
@@ -56,6 +57,65 @@ def _drift(args) -> int:
     return 0
 
 
+DEFAULT_MAP = "maps/demo_orchard.geojson"
+
+
+def _load_map(path: str):
+    from pathlib import Path
+
+    from seetree_appliance.errors import DataError
+    from seetree_appliance.orchard.importers import load_any
+    if not Path(path).is_file():
+        raise DataError(f"--map {path}: no such file")
+    return load_any(path)
+
+
+def _render_config(args):
+    from seetree_appliance.sim.render import RenderConfig
+    lighting = "sun" if getattr(args, "lighting", "sun") == "mixed" else args.lighting
+    return RenderConfig.from_presets(args.preset, lighting, _config(args).camera,
+                                     camera_height_m=args.camera_height_m)
+
+
+def _dataset(args) -> int:
+    from tqdm import tqdm
+
+    from seetree_appliance.errors import DataError
+    from seetree_appliance.sim.render.dataset import export_dataset
+    if args.images < 1:
+        raise DataError(f"--images must be >= 1 (got {args.images})")
+    config = _render_config(args)
+    orchard_map = _load_map(args.map)
+    with tqdm(total=args.images, desc="rendering", unit="image") as bar:
+        summary = export_dataset(args.out, args.images, args.seed, orchard_map, config, _config(args),
+                                 lighting=args.lighting, spacing_m=args.spacing_m, progress=bar.update)
+    print(f"wrote {summary.images} images to {summary.out_dir} ({summary.traversals} row traversals, "
+          f"{summary.frames_without_target} frames without a trunk in range skipped)")
+    return 0
+
+
+def _render_bench(args) -> int:
+    from seetree_appliance.errors import DataError
+    from seetree_appliance.sim.render.bench import bench_render
+    if args.frames < 1:
+        raise DataError(f"--frames must be >= 1 (got {args.frames})")
+    res = bench_render(_load_map(args.map), _render_config(args), args.frames, args.seed)
+    print(f"render {res.width_px}x{res.height_px} {args.lighting}: median {res.median_ms:.1f} ms/frame "
+          f"({1e3 / res.median_ms:.0f} frames/s), p90 {res.p90_ms:.1f} ms, median CPU {res.median_cpu_ms:.1f} ms, "
+          f"{res.frames} frames, single thread")
+    return 0
+
+
+def _add_render_args(p, lighting_default: str) -> None:
+    p.add_argument("--map", default=DEFAULT_MAP, help=f"orchard map (default {DEFAULT_MAP})")
+    p.add_argument("--preset", default="848x480", help="D435 colour intrinsics: 848x480 (default) or 640x480")
+    p.add_argument("--lighting", default=lighting_default, help="sun, shade, overcast"
+                   + (" or mixed (cycled per traversal)" if lighting_default == "mixed" else ""))
+    p.add_argument("--camera-height-m", type=float, default=0.6, help="optical centre above the ground (m)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sim-config", metavar="TOML", help="simulator overrides ([camera] mount, depth noise)")
+
+
 def register(subparsers) -> None:
     sim = subparsers.add_parser("sim", help="simulator configuration and checks",
                                 description="The observation-level orchard simulator.")
@@ -75,6 +135,18 @@ def register(subparsers) -> None:
     p.add_argument("--turns", type=int, default=43)
     p.add_argument("--traversals", type=int, default=12)
     p.set_defaults(func=_drift)
+    p = sub.add_parser("dataset", help="render RGB-D images with ground truth in the original's layout",
+                       description="Write rgb/, depth/ (16-bit mm), data/ (JSON: ground_truth_width, "
+                                   "x_position_in_image, extras) and masks/ (16-bit instance ids).")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--images", type=int, required=True, metavar="N")
+    p.add_argument("--spacing-m", type=float, default=0.4, help="travel between consecutive frames (m)")
+    _add_render_args(p, "mixed")
+    p.set_defaults(func=_dataset)
+    p = sub.add_parser("render-bench", help="median ms per rendered RGB-D frame (single thread)")
+    p.add_argument("--frames", type=int, default=100)
+    _add_render_args(p, "sun")
+    p.set_defaults(func=_render_bench)
     sim.set_defaults(func=lambda args: (sim.print_help(), 2)[1])
 
 

@@ -45,7 +45,7 @@ import math
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
-from enum import StrEnum
+from enum import Enum
 
 import cv2
 import numpy as np
@@ -55,7 +55,10 @@ from seetree_appliance.odometry.visual_params import VisualOdometryParams
 from seetree_appliance.perception.width.geometry import Intrinsics
 
 
-class VoStatus(StrEnum):
+class VoStatus(str, Enum):  # not StrEnum: the package supports Python 3.10
+    def __str__(self) -> str:
+        return self.value
+
     OK = "ok"
     FIRST_FRAME = "first_frame"  # no previous frame to compare with
     BAD_FRAME = "bad_frame"  # wrong size or type for the intrinsics
