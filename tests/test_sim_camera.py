@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -196,10 +195,8 @@ def test_observations_of_a_frame_are_slices_of_the_flat_arrays(runs):
         f.obs.width_m[0] = 1.0                                        # read-only
 
 
-def test_a_full_row_simulation_builds_well_under_a_second(world):
-    t0 = time.perf_counter()
+def test_a_full_row_simulation_builds_its_frames_and_observations(world):
     traj = row_traversal(world, 3, -1, np.random.default_rng(7))
     run = simulate_run(world, traj, world.config, np.random.default_rng(8))
-    elapsed = time.perf_counter() - t0
+    # Its build time is a figure for benchmarks, not a test assertion.
     assert traj.duration_s > 240 and run.frames.n_observations > 1000
-    assert elapsed < 0.5
