@@ -40,19 +40,24 @@ def red_is_trunk_model(path):
     return path
 
 
-def write_frame(tmp_path):
-    """A red vertical cylinder of known diameter in front of a grey background beyond 4 m."""
+def cylinder_frame(x_m: float = X_M, diameter_m: float = DIAMETER_M, z_m: float = Z_M):
+    """A red vertical cylinder ray-traced in front of a grey background beyond 4 m: (rgb, depth
+    in mm, the image x of its axis)."""
     u = (np.arange(W) + 0.5 - INTR.cx_px) / INTR.fx_px
-    along = u * X_M + Z_M
+    along = u * x_m + z_m
     norm2 = u * u + 1.0
-    disc = along**2 - norm2 * (X_M**2 + Z_M**2 - (DIAMETER_M / 2) ** 2)
+    disc = along**2 - norm2 * (x_m**2 + z_m**2 - (diameter_m / 2) ** 2)
     hit = disc > 0
     z_hit = (along - np.sqrt(np.where(hit, disc, 0.0))) / norm2
     depth = np.full((H, W), 4500, np.uint16)
     rgb = np.full((H, W, 3), 70, np.uint8)
-    rows = slice(40, H)
-    depth[rows, hit] = np.round(z_hit[hit] * 1000).astype(np.uint16)
-    rgb[rows, hit] = (255, 0, 0)
+    depth[40:, hit] = np.round(z_hit[hit] * 1000).astype(np.uint16)
+    rgb[40:, hit] = (255, 0, 0)
+    return rgb, depth, INTR.cx_px + INTR.fx_px * x_m / z_m
+
+
+def write_frame(tmp_path):
+    rgb, depth, _ = cylinder_frame()
     cv2.imwrite(str(tmp_path / "rgb.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(tmp_path / "depth.png"), depth)
     return tmp_path / "rgb.png", tmp_path / "depth.png"

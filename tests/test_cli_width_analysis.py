@@ -6,27 +6,11 @@ import csv
 import json
 
 import cv2
-import numpy as np
 import pytest
+from test_cli_perceive import DIAMETER_M, INTR, Z_M, cylinder_frame, red_is_trunk_model
 
 from seetree_appliance.cli import main
 from seetree_appliance.perception import analysis
-from test_cli_perceive import DIAMETER_M, H, INTR, W, Z_M, red_is_trunk_model
-
-
-def cylinder_frame(x_m: float, diameter_m: float = DIAMETER_M, z_m: float = Z_M):
-    u = (np.arange(W) + 0.5 - INTR.cx_px) / INTR.fx_px
-    along = u * x_m + z_m
-    norm2 = u * u + 1.0
-    disc = along**2 - norm2 * (x_m**2 + z_m**2 - (diameter_m / 2) ** 2)
-    hit = disc > 0
-    z_hit = (along - np.sqrt(np.where(hit, disc, 0.0))) / norm2
-    depth = np.full((H, W), 4500, np.uint16)
-    rgb = np.full((H, W, 3), 70, np.uint8)
-    depth[40:, hit] = np.round(z_hit[hit] * 1000).astype(np.uint16)
-    rgb[40:, hit] = (255, 0, 0)
-    x_px = INTR.cx_px + INTR.fx_px * x_m / z_m
-    return rgb, depth, x_px
 
 
 def write_dataset(root, frames):
@@ -58,7 +42,8 @@ def test_width_analysis_summary_matches_the_known_answers(tmp_path, capsys):
     assert summary["mean_width_error_mm"] < Z_M / INTR.fx_px * 1.5 * 1e3  # within 1.5 px
     assert summary["mean_x_error_px"] < 2.0
     assert summary["ms_per_image_median"] > 0
-    rows = list(csv.DictReader(open(tmp_path / "res" / "summary_images.csv")))
+    with open(tmp_path / "res" / "summary_images.csv") as fh:
+        rows = list(csv.DictReader(fh))
     assert [r["image"] for r in rows] == ["0000", "0001", "0002", "0003"]
     assert rows[3]["matched_width"].endswith(";")  # the second trunk was not matched
     assert "recall 0.800" in capsys.readouterr().out

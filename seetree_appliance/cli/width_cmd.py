@@ -25,8 +25,7 @@ def _width_analysis(args) -> int:
     from tqdm import tqdm
 
     from seetree_appliance.errors import DataError
-    from seetree_appliance.perception import Segmenter, SegmenterConfig
-    from seetree_appliance.perception import analysis
+    from seetree_appliance.perception import Segmenter, SegmenterConfig, analysis
     from seetree_appliance.perception.width import WidthPipeline, WidthPipelineParams
 
     if args.every_nth < 1:
