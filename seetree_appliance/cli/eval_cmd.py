@@ -28,6 +28,16 @@ def register(subparsers) -> None:
     p.add_argument("--markdown", help="write the tables (Markdown) here")
     p.add_argument("--plot", metavar="DIR", help="write PNG figures into DIR")
     p.add_argument("--trials-csv", metavar="PATH", help="write every trial's result (CSV) here")
+    p.add_argument("--observations", default="simulated", choices=("simulated", "rendered", "rendered-masks"),
+                   help="trunk detections: the simulator's observation model (default), rendered RGB-D frames "
+                        "through the ONNX segmenter and the width pipeline, or rendered frames with the "
+                        "renderer's own masks in place of the model (slow: ~60-80 ms a frame per core)")
+    p.add_argument("--model", default="models/trunks.onnx",
+                   help="ONNX segmentation model for --observations rendered (default: %(default)s)")
+    p.add_argument("--providers", default="cpu",
+                   help="onnxruntime provider preference for --observations rendered (default: %(default)s)")
+    p.add_argument("--render-cache", metavar="DIR",
+                   help="keep each drive's rendered observations here and reuse them on the next run")
     p.add_argument("--cached", metavar="DIR", help="the original's cached filter data (one JSON per run)")
     p.add_argument("--regimen", metavar="CSV", help="the original's test-regimen CSV (with --cached)")
     p.set_defaults(func=_eval)
@@ -61,13 +71,23 @@ def _eval(args) -> int:
     if args.cached or args.regimen:
         if not (args.cached and args.regimen):
             raise SeeTreeError("--cached DIR and --regimen CSV go together (and --map the original's map JSON)")
+        if args.observations != "simulated":
+            raise SeeTreeError("--observations applies to simulated drives; the cached data brings its own detections")
         ev = setup.cached(args.map, args.cached, args.regimen, args.trials, args.seed)
         print("cached data holds wheel odometry only: --odometry, --scenarios, --starts and --turns do not "
               "apply; each regimen test runs --trials trials, labelled by its start area's size")
     else:
+        perception = None
+        if args.observations != "simulated":
+            from seetree_appliance.evaluation.rendered import PerceptionSettings
+
+            providers = tuple(s.strip() for s in args.providers.split(",") if s.strip())
+            perception = PerceptionSettings(mode=args.observations, model_path=args.model, providers=providers)
         ev = setup.simulated(args.map, args.seed, args.starts, args.trials, args.turns, args.traversals,
                              odometry, scenarios, args.sim_config,
-                             progress_factory=lambda n, desc: tqdm(total=n, desc=desc, unit="drive", leave=False))
+                             progress_factory=lambda n, desc: tqdm(total=n, desc=desc, leave=False,
+                                                                   unit="drive" if desc.startswith("sim") else "frame"),
+                             perception=perception, workers=args.workers, render_cache=args.render_cache)
     orchard_map, runs, tasks, cfg, title = ev.orchard_map, ev.runs, ev.tasks, ev.config, ev.title
     if not tasks:
         raise SeeTreeError("no trials to run: check --starts/--trials/--turns and --scenarios")
@@ -78,7 +98,7 @@ def _eval(args) -> int:
     tables = report.markdown_tables(rows)
     print(f"\n{title}: {len(result.trials)} trials in {elapsed:.0f} s\n")
     print(tables)
-    extra = {"map": args.map, "seed": args.seed, "trials_run": len(result.trials), "run_time_s": round(elapsed, 1),
+    extra = {"map": args.map, "seed": args.seed, "observations": args.observations, "title": title, "trials_run": len(result.trials), "run_time_s": round(elapsed, 1),
              "workers": args.workers or os.cpu_count()}
     if args.json:
         report.write_json(rows, args.json, extra)

@@ -24,10 +24,13 @@ class EvaluationSetup:
 
 def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, traversals: int,
               odometry: tuple[str, ...], scenarios: tuple[str, ...], sim_config_path: str | None = None,
-              progress_factory=None) -> EvaluationSetup:
+              progress_factory=None, perception=None, workers: int | None = None,
+              render_cache: str | None = None) -> EvaluationSetup:
     """Simulate the drives behind a map and lay out the paper's trials on them.
 
     `progress_factory(total, desc)`, when given, returns a context manager with `update(n)`.
+    `perception` (a rendered.PerceptionSettings), when given, replaces the observation-level
+    detections of the drives the trials use with rendered frames through the perception stack.
     """
     from seetree_appliance.evaluation.simulated import simulate_drives
     from seetree_appliance.orchard.geojson_io import load_map
@@ -39,13 +42,32 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
     n_turns = turns if "turns" in scenarios else 0
     if progress_factory is not None:
         with progress_factory(n_trav + n_turns, "simulating drives") as bar:
-            _, runs, _ = simulate_drives(orchard_map, sim_config, seed, n_trav, n_turns, progress=bar.update)
+            world, runs, sims = simulate_drives(orchard_map, sim_config, seed, n_trav, n_turns, progress=bar.update)
     else:
-        _, runs, _ = simulate_drives(orchard_map, sim_config, seed, n_trav, n_turns)
+        world, runs, sims = simulate_drives(orchard_map, sim_config, seed, n_trav, n_turns)
     cfg = protocol.ProtocolConfig(starts=starts, trials=trials, turns=turns, odometry=odometry,
                                   scenarios=scenarios, seed=seed)
-    return EvaluationSetup(orchard_map, runs, protocol.build_tasks(orchard_map, runs, cfg), cfg,
-                           f"simulated on {map_path}, seed {seed}")
+    # Starts are laid out on the simulated drives' truth (a trunk in view), not on their detections.
+    tasks = protocol.build_tasks(orchard_map, runs, cfg)
+    title = f"simulated on {map_path}, seed {seed}"
+    if perception is not None:
+        from seetree_appliance.evaluation.rendered import render_observations
+
+        needed = {t.run_index for t in tasks}
+        total = sum(len(runs[i]) for i in needed)
+        desc = f"rendering + perception ({perception.mode})"
+        if progress_factory is not None:
+            with progress_factory(total, desc) as bar:
+                runs, stats = render_observations(world, sims, runs, sim_config, seed, perception, map_path,
+                                                  workers, render_cache, needed, progress=bar.update)
+        else:
+            runs, stats = render_observations(world, sims, runs, sim_config, seed, perception, map_path,
+                                              workers, render_cache, needed)
+        title += (f", observations {perception.mode}"
+                  + (f" ({perception.model_path})" if perception.mode == "rendered" else "")
+                  + f": {stats.frames} frames, {stats.detections / max(stats.frames, 1):.2f} trunks/frame, "
+                    f"median {stats.ms_render_median:.0f} ms render + {stats.ms_perception_median:.0f} ms perception")
+    return EvaluationSetup(orchard_map, runs, tasks, cfg, title)
 
 
 def cached(map_path: str, cached_dir: str, regimen_path: str, trials: int, seed: int) -> EvaluationSetup:
