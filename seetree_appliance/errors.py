@@ -69,3 +69,16 @@ class ModelError(SeeTreeError):
 
 class FrameError(SeeTreeError):
     """A camera frame the segmenter cannot use (empty, truncated, wrong channels or dtype)."""
+
+
+class DeviceError(SeeTreeError):
+    """A sensor that cannot be opened or stopped answering: names the device and what to check."""
+
+    exit_code = 3
+
+    def __init__(self, device: str, problem: str, *, hint: str = "") -> None:
+        message = f"{device}: {problem}."
+        if hint:
+            message += f" {hint}"
+        super().__init__(message)
+        self.device = device
