@@ -42,7 +42,7 @@ def _to_u8(c: float) -> np.uint8:
     return np.uint8(min(max(v, 0.0), 255.0))
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, nogil=True)
 def render_kernel(width: int, height: int, fx: float, fy: float, cx: float, cy: float,
                   ox: float, oy: float, oz: float, yaw: float,
                   bx, by, lx, ly, rad, hgt, col, tseed, post, col_lo, col_hi, row_lo, row_hi, thin,
@@ -237,7 +237,7 @@ def render_kernel(width: int, height: int, fx: float, fy: float, cx: float, cy: 
     _depth_pass(width, height, thin, depth_par, frame_seed, depth_mm, inst, zbuf, kind, luma)
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, nogil=True)
 def _depth_pass(width, height, thin, depth_par, frame_seed, depth_mm, inst, zbuf, kind, luma):
     """D435-like depth from the true z: holes at edges, on thin/dark surfaces and leaves, z^2 noise."""
     k_noise = depth_par[D_K]
