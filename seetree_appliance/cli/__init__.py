@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "seetree_appliance.cli.calibrate_cmd",
     "seetree_appliance.cli.perceive_cmd",
     "seetree_appliance.cli.width_cmd",
+    "seetree_appliance.cli.flash_cmd",
     "seetree_appliance.cli.bag_cmd",
 )
 
