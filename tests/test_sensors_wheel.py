@@ -145,3 +145,41 @@ def test_a_missing_serial_port_is_a_clear_device_error(tmp_path):
     src = WheelSource(f"serial://{tmp_path}/no-such-tty?baud=115200")
     with pytest.raises(DeviceError, match="dialout"):
         src.open(lambda: 0.0)
+
+
+def test_a_silent_bridge_is_a_reported_gap_and_the_input_recovers(sim_wheel):
+    """Unplug: the bridge goes silent for 40 samples (0.8 s at 50 Hz); the driver's stall timeout
+    (0.3 s) turns the silence into a gap, and the samples after it arrive again."""
+    from seetree_appliance.sim.wheel_device import WheelUdpSender
+
+    src = WheelSource("udp://127.0.0.1:0", stall_timeout_s=0.3)
+    thread = SensorThread(src, queue_size=100_000, backoff_initial_s=0.01)
+    got = []
+    resumed = threading.Event()
+    first_batch = threading.Event()
+
+    def collect(sample):
+        got.append(sample)
+        if len(got) == 20:
+            first_batch.set()
+        if thread.stats()["gaps_s"]:
+            resumed.set()
+
+    thread.add_listener(collect)
+    thread.start()
+    assert thread.wait_opened(2.0)
+    sender = WheelUdpSender(sim_wheel, ("127.0.0.1", src.bound_port), realtime=True, count=200).start()
+    try:
+        assert first_batch.wait(5.0)
+        sender.unplug(40)
+        assert resumed.wait(10.0), thread.stats()
+    finally:
+        sender.stop()
+        thread.stop()
+    s = thread.stats()
+    assert sender.dropped == 40
+    assert len(s["gaps_s"]) == 1 and 0.6 <= s["gaps_s"][0] <= 3.0 and s["opens"] == 2
+    assert "no valid odometry line" in s["last_error"]
+    # nothing after the gap is lost: device times continue past the dropped stretch
+    times = np.array([g.device_time_s for g in got])
+    assert np.all(np.diff(times) > 0) and np.max(np.diff(times)) >= 40 / 50

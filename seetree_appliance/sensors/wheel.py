@@ -16,8 +16,9 @@ Transports, chosen by `url`:
 - `serial:///dev/ttyUSB0?baud=115200`: lines on a serial port (pyserial).
 
 A line that does not parse, or whose checksum is wrong, is counted and skipped, never fatal.
-A serial port that vanishes raises DeviceError, so the sensor thread reopens it; UDP has no
-connection to lose, so silence shows only as the last-sample age in the thread's stats.
+A serial port that vanishes raises DeviceError, so the sensor thread reopens it. UDP has no
+connection to lose, so silence is the fault: no valid line for `stall_timeout_s` (after the
+first one) raises DeviceError too, and the thread records the gap until lines come back.
 """
 
 from __future__ import annotations
@@ -131,7 +132,12 @@ class WheelEndpoint:
 class WheelSource:
     """SensorSource for the wheel-odometry line input (see the module docstring)."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, stall_timeout_s: float = 1.0) -> None:
+        if stall_timeout_s <= 0:
+            raise ValueError(f"stall_timeout_s must be > 0 (got {stall_timeout_s})")
+        self.stall_timeout_s = float(stall_timeout_s)
+        self._last_valid_s: float | None = None
+        self._first_port = 0
         self.endpoint = WheelEndpoint.parse(url)
         self.name = f"wheel {url}"
         self._clock: Callable[[], float] | None = None
@@ -153,13 +159,16 @@ class WheelSource:
         ep = self.endpoint
         if ep.kind == "udp":
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            # Port 0 picks a free port once; a reopen keeps it, so the sender's target stays valid.
+            port = self._first_port if ep.port == 0 and self._first_port else ep.port
             try:
-                sock.bind((ep.host, ep.port))
+                sock.bind((ep.host, port))
             except OSError as exc:
                 sock.close()
                 raise DeviceError(self.name, f"cannot listen on UDP {ep.host}:{ep.port} ({exc.strerror})",
                                   hint="Another program may hold the port; pick another in [sensors.wheel] url.") from None
             self._sock = sock
+            self._first_port = sock.getsockname()[1]
             return
         import serial
 
@@ -184,6 +193,7 @@ class WheelSource:
             return self._pending.popleft()
         chunk = self._receive(timeout_s)
         if not chunk:
+            self._check_stall()
             return None
         receipt = self._clock()
         self._buffer += chunk
@@ -199,7 +209,19 @@ class WheelSource:
                 self._pending.append(parse_line(line, receipt))
             except LineError as exc:
                 self._reject(exc.reason)
-        return self._pending.popleft() if self._pending else None
+        if self._pending:
+            self._last_valid_s = receipt
+            return self._pending.popleft()
+        self._check_stall()
+        return None
+
+    def _check_stall(self) -> None:
+        """Silence after data is the UDP bridge's unplug: raise, so the thread reports the gap."""
+        if self._last_valid_s is not None and self._clock() - self._last_valid_s > self.stall_timeout_s:
+            silent_s = self._clock() - self._last_valid_s
+            self._last_valid_s = None  # one error per silence; the next line starts afresh
+            raise DeviceError(self.name, f"no valid odometry line for {silent_s:.1f} s",
+                              hint="Check the vehicle bridge and the cable or network to it.")
 
     def _receive(self, timeout_s: float) -> bytes:
         if self._sock is not None:

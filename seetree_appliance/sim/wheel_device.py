@@ -7,7 +7,8 @@
 The lines are exactly what `sensors.wheel` documents, so the real driver reads them. Pacing
 follows the drive's own sample times from when the sender starts (`realtime=True`), or
 sends everything at once (`realtime=False`, for tests that only check content).
-`count` limits the drive to its first samples. `inject(raw)` sends arbitrary bytes as one datagram (garbage, a bad checksum).
+`count` limits the drive to its first samples. `unplug(samples)` drops the next `samples`
+samples, as a disconnected bridge would (the driver sees silence). `inject(raw)` sends arbitrary bytes as one datagram (garbage, a bad checksum).
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ class WheelUdpSender:
         self._stop = threading.Event()
         self.finished = threading.Event()
         self.sent = 0
+        self.dropped = 0
+        self._drop_next = 0
+        self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="sim:wheel", daemon=True)
 
     def start(self) -> "WheelUdpSender":
@@ -46,6 +50,11 @@ class WheelUdpSender:
         self._thread.join(timeout_s)
         self._sock.close()
         return not self._thread.is_alive()
+
+    def unplug(self, samples: int) -> None:
+        """Send nothing for the next `samples` samples of the drive (a pulled cable)."""
+        with self._lock:
+            self._drop_next += max(0, int(samples))
 
     def inject(self, raw: bytes) -> None:
         self._sock.sendto(raw, self.target)
@@ -65,6 +74,13 @@ class WheelUdpSender:
                     if wait > 0 and self._stop.wait(wait):
                         break
                 j = min(n, i + self.lines_per_datagram)
+                with self._lock:
+                    drop = min(self._drop_next, j - i)
+                    self._drop_next -= drop
+                if drop:
+                    self.dropped += drop
+                    i += drop
+                    continue
                 self._sock.sendto(b"".join(self.line(k) for k in range(i, j)), self.target)
                 self.sent += j - i
                 i = j
