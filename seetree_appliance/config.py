@@ -89,7 +89,7 @@ class ImuConfig:
     uart_device: str = _key("/dev/ttyTHS0", doc="UART on header pins 8/10 (interface = uart)")
     report: str = _key("rotation_vector", choices=("rotation_vector", "game_rotation_vector"),
                        doc="rotation_vector is magnetometer-referenced; the game vector has no north")
-    rate_hz: float = _key(50.0, unit="Hz", lo=1.0, hi=400.0, doc="report rate")
+    rate_hz: float = _key(100.0, unit="Hz", lo=1.0, hi=400.0, doc="report rate (the filter wants 100 Hz or more)")
     yaw_offset_deg: float = _key(0.0, unit="deg", lo=-180.0, hi=180.0,
                                  doc="added last: map heading = yaw - declination + convergence + this")
     magnetic_declination_deg: float = _key(0.0, unit="deg", lo=-90.0, hi=90.0,

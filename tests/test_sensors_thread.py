@@ -112,3 +112,28 @@ def test_a_full_queue_keeps_the_freshest_samples():
 def test_queue_size_must_be_positive():
     with pytest.raises(ValueError):
         SampleQueue(0)
+
+
+class SlowOpenSource(ScriptedSource):
+    """An open that would take 30 s (a device that never answers) unless aborted."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.aborted = threading.Event()
+        self.opening = threading.Event()
+
+    def open(self, clock) -> None:
+        self.opening.set()
+        if self.aborted.wait(30.0):
+            raise DeviceError("slow", "open abandoned")
+
+    def abort(self) -> None:
+        self.aborted.set()
+
+
+def test_stop_aborts_an_open_in_progress():
+    src = SlowOpenSource()
+    t = SensorThread(src).start()
+    assert src.opening.wait(2.0)
+    assert t.stop(timeout_s=1.0) and not t.alive
+    assert src.aborted.is_set()

@@ -21,6 +21,8 @@ The contract a driver (`SensorSource`) fulfils:
   skipped; it never raises.
 - `close()`: release the device; safe to call twice.
 - optional `stats()`: extra driver counters (e.g. bad checksums) merged into the thread's.
+- optional `abort()`: make an `open` in progress give up now (called by `stop()` from another
+  thread), so that a stop never waits out an open timeout.
 
 The queue drops the oldest sample when full and counts the drops: a slow consumer sees the
 freshest data, never a stale backlog.
@@ -129,6 +131,12 @@ class SensorThread:
     def stop(self, timeout_s: float = 1.0) -> bool:
         """Ask the thread to stop and wait for it; True when it has. Idempotent."""
         self._stop.set()
+        abort = getattr(self.source, "abort", None)
+        if callable(abort) and self.alive:
+            try:
+                abort()
+            except Exception as exc:  # aborting is best effort; the join below says whether it worked
+                logger.debug("%s: abort failed: %s", self.name, exc)
         if self._thread is not None:
             self._thread.join(timeout_s)
         stopped = self._thread is None or not self._thread.is_alive()
