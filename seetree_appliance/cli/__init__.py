@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "seetree_appliance.cli.width_cmd",
     "seetree_appliance.cli.flash_cmd",
     "seetree_appliance.cli.bag_cmd",
+    "seetree_appliance.cli.doctor_cmd",
 )
 
 

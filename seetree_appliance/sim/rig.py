@@ -1,0 +1,135 @@
+"""Every simulated device of one simulated drive, behind the real drivers' interfaces.
+
+    rig = SimulatedRig.from_map(orchard_map, seed=0).start()
+    sources = rig.driver_sources()      # the REAL drivers, pointed at the simulated devices
+    ...
+    rig.stop()
+
+- camera: `sim.realsense_device.SimulatedD435`, a pyrealsense2 software_device fed by the
+  renderer, opened by `sensors.realsense.RealSenseSource` through `pipeline.set_device`;
+- GNSS: `sim.gnss_device.SimulatedZedF9P`, NMEA on a pseudo-terminal, read by
+  `sensors.gnss_nmea.GnssNmeaSource`;
+- IMU: `sim.bno085_device.Bno085Emulator`, SHTP over a pseudo-terminal, read by
+  `sensors.bno08x.Bno08xSource` (the adafruit_bno08x library);
+- wheel: `sim.wheel_device.WheelUdpSender`, $SEEWO lines over UDP on loopback, read by
+  `sensors.wheel.WheelSource`.
+
+All four follow the same drive (one `SimRun` of a row traversal), paced in real time from
+`start()`, so the samples the drivers deliver can be checked against the simulation.
+"""
+
+from __future__ import annotations
+
+import socket
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from seetree_appliance.orchard.model import OrchardMap
+from seetree_appliance.sim.config import SimConfig
+
+DEVICES = ("camera", "gnss", "imu", "wheel")
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port nobody holds now (the driver binds it next; loopback only)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class SimulatedRig:
+    world: Any
+    run: Any  # sim.run.SimRun: the drive every device follows
+    camera: Any = None
+    gnss: Any = None
+    imu: Any = None
+    wheel: Any = None
+    wheel_port: int = 0
+    devices: tuple[str, ...] = DEVICES
+
+    @classmethod
+    def from_map(cls, orchard_map: OrchardMap, seed: int = 0, *, alley: int | None = None, direction: int = 1,
+                 sim_config: SimConfig | None = None, camera_preset: str = "848x480@15",
+                 devices: tuple[str, ...] = DEVICES) -> "SimulatedRig":
+        from seetree_appliance.sim.render.scene import Scene
+        from seetree_appliance.sim.run import simulate_run
+        from seetree_appliance.sim.trajectory import row_traversal
+        from seetree_appliance.sim.world import World
+
+        unknown = set(devices) - set(DEVICES)
+        if unknown:
+            raise ValueError(f"unknown simulated devices {sorted(unknown)}; choose from {', '.join(DEVICES)}")
+        sim_config = sim_config or SimConfig.default()
+        r_world, r_scene, r_traj, r_run = np.random.default_rng([seed, 23]).spawn(4)
+        world = World.from_map(orchard_map, sim_config, r_world)
+        if alley is None:
+            alleys = world.interior_alleys or tuple(range(world.n_alleys))
+            alley = alleys[len(alleys) // 2]
+        traj = row_traversal(world, alley, direction, r_traj)
+        run = simulate_run(world, traj, sim_config, r_run)
+        rig = cls(world, run, devices=tuple(devices))
+        if "camera" in devices:
+            from seetree_appliance.sim.realsense_device import SimulatedD435
+
+            rig.camera = SimulatedD435(Scene.from_world(world, r_scene), traj, preset=camera_preset,
+                                       camera=sim_config.camera, seed=seed)
+        if "gnss" in devices:
+            from seetree_appliance.sim.gnss_device import SimulatedZedF9P
+
+            rig.gnss = SimulatedZedF9P(run)
+        if "imu" in devices:
+            from seetree_appliance.sim.bno085_device import Bno085Emulator
+
+            rig.imu = Bno085Emulator(run.imu)
+        if "wheel" in devices:
+            from seetree_appliance.sim.wheel_device import WheelUdpSender
+
+            rig.wheel_port = free_udp_port()
+            rig.wheel = WheelUdpSender(run.wheel, ("127.0.0.1", rig.wheel_port))
+        return rig
+
+    def start(self) -> "SimulatedRig":
+        for name in self.devices:
+            getattr(self, name).start()
+        return self
+
+    def stop(self) -> None:
+        """Stops every device; runs every stop even if one fails, then raises the first error."""
+        first: BaseException | None = None
+        for name in self.devices:
+            try:
+                getattr(self, name).stop()
+            except Exception as exc:  # stop all the others before reporting it
+                first = first or exc
+        if first is not None:
+            raise first
+
+    def __enter__(self) -> "SimulatedRig":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def driver_sources(self) -> dict[str, Any]:
+        """The real drivers, each pointed at its simulated device."""
+        out: dict[str, Any] = {}
+        if self.camera is not None:
+            from seetree_appliance.sensors.realsense import RealSenseSource
+
+            out["camera"] = RealSenseSource(self.camera.preset, device_factory=self.camera.device)
+        if self.gnss is not None:
+            from seetree_appliance.sensors.gnss_nmea import GnssNmeaSource
+
+            out["gnss"] = GnssNmeaSource(self.gnss.path)
+        if self.imu is not None:
+            from seetree_appliance.sensors.bno08x import Bno08xSource
+
+            out["imu"] = Bno08xSource(interface="uart", port=self.imu.path)
+        if self.wheel is not None:
+            from seetree_appliance.sensors.wheel import WheelSource
+
+            out["wheel"] = WheelSource(f"udp://127.0.0.1:{self.wheel_port}")
+        return out

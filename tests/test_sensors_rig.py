@@ -1,0 +1,126 @@
+"""All four simulated devices at once, read by the real drivers in their own threads (issue #4).
+
+Over 20 s of one simulated drive: camera >= 14 fps with frames exactly what the renderer sent,
+GNSS >= 5 Hz with positions equal to the simulated fixes to 1e-7 deg, IMU >= 90 Hz with
+headings equal to the simulated yaw to 0.01 rad, wheel odometry at its rate; then every
+thread stops and none is left behind.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import zlib
+
+import numpy as np
+import pytest
+
+from seetree_appliance.cli import main
+from seetree_appliance.sensors.thread import SensorThread
+from seetree_appliance.sim.rig import SimulatedRig
+from seetree_appliance.sim.trajectory import wrap_angle
+
+from conftest import make_block_map
+
+DRIVE_S = 20.0
+
+
+def _crc(a: np.ndarray) -> int:
+    return zlib.crc32(np.ascontiguousarray(a).tobytes())
+
+
+@pytest.fixture(scope="module")
+def rig_drive():
+    orchard_map = make_block_map(rows=4, trees_per_row=60, tree_spacing_m=1.0, post_every=10)
+    before = {t.ident for t in threading.enumerate()}
+    rig = SimulatedRig.from_map(orchard_map, seed=3)
+    sources = rig.driver_sources()
+    threads = {name: SensorThread(src, queue_size=1 if name == "camera" else 4) for name, src in sources.items()}
+    got: dict[str, list] = {name: [] for name in threads}
+    crcs: list = []
+    for name, t in threads.items():
+        if name == "camera":  # checksum frames as they arrive: 20 s of them would not fit in memory
+            t.add_listener(lambda f: crcs.append((f.frame_number, f.receipt_s, _crc(f.rgb), _crc(f.depth_mm))))
+        else:
+            t.add_listener(got[name].append)
+    rig.start()
+    for t in threads.values():
+        t.start()
+    try:
+        for name, t in threads.items():
+            assert t.wait_opened(10.0), (name, t.stats())
+        done = threading.Event()
+        done.wait(DRIVE_S + 1.0)  # the drive itself: the devices and drivers run on their own meanwhile
+        stats = {name: t.stats() for name, t in threads.items()}
+        t_stop = time.monotonic()
+        stopped = {name: t.stop(1.0) for name, t in threads.items()}
+        stop_s = time.monotonic() - t_stop
+    finally:
+        for t in threads.values():
+            t.stop()
+        rig.stop()
+    left = [t.name for t in threading.enumerate() if t.ident not in before and t.is_alive()]
+    return dict(rig=rig, got=got, crcs=crcs, stats=stats, stopped=stopped, stop_s=stop_s, left=left)
+
+
+def _rate(receipts: list[float]) -> float:
+    return (len(receipts) - 1) / (receipts[-1] - receipts[0])
+
+
+def test_camera_at_14_fps_with_the_renderers_frames(rig_drive):
+    crcs, sent = rig_drive["crcs"], rig_drive["rig"].camera.sent
+    assert crcs[-1][1] - crcs[0][1] >= DRIVE_S - 1.0
+    assert _rate([c[1] for c in crcs]) >= 14.0, rig_drive["stats"]["camera"]
+    for number, _, rgb_crc, depth_crc in crcs:
+        assert (rgb_crc, depth_crc) == (sent[number].rgb_crc, sent[number].depth_crc), number
+
+
+def test_gnss_at_5_hz_with_the_simulated_positions(rig_drive):
+    fixes = rig_drive["got"]["gnss"]
+    sent = {round(s.epoch.device_time_s, 3): s.epoch for s in rig_drive["rig"].gnss.sent}
+    run_gnss = rig_drive["rig"].run.gnss
+    assert _rate([f.receipt_s for f in fixes]) >= 5.0 and len(fixes) >= 5 * (DRIVE_S - 1)
+    for f in fixes:
+        e = sent[round(f.device_time_s, 3)]
+        assert abs(f.lat_deg - run_gnss.lat_deg[e.fix_index]) <= 1e-7
+        assert abs(f.lon_deg - run_gnss.lon_deg[e.fix_index]) <= 1e-7
+
+
+def test_imu_at_90_hz_with_the_simulated_headings(rig_drive):
+    samples = rig_drive["got"]["imu"]
+    emitted = {r.raw_ijkr: r for r in rig_drive["rig"].imu.log}
+    assert _rate([s.receipt_s for s in samples]) >= 90.0, rig_drive["stats"]["imu"]
+    errors = [abs(wrap_angle(s.heading_map_rad - emitted[tuple(round(c * 16384) for c in s.quaternion_ijkr)].yaw_map_rad))
+              for s in samples]
+    assert len(errors) >= 90 * (DRIVE_S - 1) and max(errors) <= 0.01
+
+
+def test_wheel_odometry_at_its_rate_with_the_simulated_values(rig_drive):
+    samples = rig_drive["got"]["wheel"]
+    wheel = rig_drive["rig"].run.wheel
+    assert _rate([s.receipt_s for s in samples]) >= 45.0
+    index = {float(t): i for i, t in enumerate(wheel.t_s)}
+    for s in samples:
+        i = index[s.device_time_s]
+        assert (s.speed_mps, s.yaw_rate_rps) == (float(wheel.v_mps[i]), float(wheel.yaw_rate_rps[i]))
+
+
+def test_nothing_blocks_and_every_thread_stops(rig_drive):
+    assert all(rig_drive["stopped"].values()) and rig_drive["stop_s"] < 4.0
+    assert rig_drive["left"] == []
+    for name, s in rig_drive["stats"].items():
+        assert s["errors"] == 0 and s["state"] == "running", (name, s)
+
+
+def test_doctor_sim_reports_every_device_ok(capsys, tmp_path):
+    out = tmp_path / "doctor.json"
+    rc = main(["doctor", "--sim", "--seconds", "4", "--json", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    for device in ("camera", "gnss", "imu", "wheel"):
+        assert f"\n{device}" in text
+    import json
+
+    reports = {r["device"]: r for r in json.loads(out.read_text())}
+    assert set(reports) == {"camera", "gnss", "imu", "wheel"} and all(r["ok"] for r in reports.values())
+    assert reports["imu"]["rate_hz"] >= 90 and reports["gnss"]["rate_hz"] >= 5
