@@ -122,6 +122,59 @@ class PowerConfig:
 
 
 @dataclass(frozen=True)
+class MapConfig:
+    """[map] The orchard map the appliance localizes in (docs/map-format.md)."""
+
+    path: str = _key("/etc/seetree/orchard.geojson", doc="orchard map: GeoJSON, the original's JSON, or CSV")
+
+
+@dataclass(frozen=True)
+class LocalizationConfig:
+    """[localization] The particle filter's odometry source and the configured start area."""
+
+    odometry: str = _key("wheel_imu", choices=("wheel", "wheel_imu", "gnss", "visual"),
+                         doc="odometry source for the motion model (docs/localization.md)")
+    start_area: str = _key("map_centre", choices=("map_centre", "point"),
+                           doc="the start area used without a checkpoint or GNSS fix: around the map's "
+                               "centre, or around start_x_m/start_y_m")
+    start_x_m: float = _key(0.0, unit="m", lo=-1e6, hi=1e6, doc="start area centre, map frame east (start_area = point)")
+    start_y_m: float = _key(0.0, unit="m", lo=-1e6, hi=1e6, doc="start area centre, map frame north (start_area = point)")
+    start_side_m: float = _key(30.0, unit="m", lo=2.0, hi=200.0, doc="side of the square configured start area")
+    gnss_area_side_m: float = _key(10.0, unit="m", lo=2.0, hi=100.0,
+                                   doc="side of the square start area around the first GNSS fix (the paper's 100 m2)")
+    particle_density_per_m2: float = _key(200.0, unit="1/m2", lo=10.0, hi=2000.0, doc="particles per m2 at start")
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """[perception] The trunk segmenter and the width pipeline (docs/perception.md)."""
+
+    model: str = _key("/opt/seetree/models/trunks.onnx", doc="ONNX segmentation model")
+    providers: str = _key("tensorrt,cuda,cpu", doc="onnxruntime provider preference, comma-separated")
+    visual_odometry: str = _key("none", choices=("none", "orb", "sift"),
+                                doc="run visual odometry on the frames (needed for odometry = visual)")
+
+
+@dataclass(frozen=True)
+class WheelConfig:
+    """[wheel] Wheel odometry from the vehicle ($SEEWO lines, docs/sensors-wheel.md)."""
+
+    source: str = _key("udp", choices=("udp", "serial", "sim", "none"), doc="input transport, simulated, or off")
+    url: str = _key("udp://0.0.0.0:5606", doc="udp://HOST:PORT or serial:///dev/DEVICE?baud=N")
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """[simulation] The simulated drive behind every `source = "sim"` device (docs/simulator.md)."""
+
+    seed: int = _key(0, lo=0, hi=2**31 - 1, doc="seed of the simulated world and drive")
+    drive: str = _key("demo", choices=("demo", "traversal"),
+                      doc="demo: the end of a row, a headland turn and the next row; traversal: one whole row")
+    row_lead_m: float = _key(40.0, unit="m", lo=1.0, hi=500.0, doc="demo drive: metres of row before the turn")
+    next_row_m: float = _key(25.0, unit="m", lo=1.0, hi=500.0, doc="demo drive: metres into the next row")
+
+
+@dataclass(frozen=True)
 class AppConfig:
     """The whole configuration, one attribute per section."""
 
@@ -130,6 +183,11 @@ class AppConfig:
     gnss: GnssConfig = field(default_factory=GnssConfig)
     imu: ImuConfig = field(default_factory=ImuConfig)
     power: PowerConfig = field(default_factory=PowerConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    localization: LocalizationConfig = field(default_factory=LocalizationConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    wheel: WheelConfig = field(default_factory=WheelConfig)
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
 
 
 SECTIONS: dict[str, type] = {
@@ -138,6 +196,11 @@ SECTIONS: dict[str, type] = {
     "gnss": GnssConfig,
     "imu": ImuConfig,
     "power": PowerConfig,
+    "map": MapConfig,
+    "localization": LocalizationConfig,
+    "perception": PerceptionConfig,
+    "wheel": WheelConfig,
+    "simulation": SimulationConfig,
 }
 
 
@@ -205,7 +268,8 @@ def to_toml(cfg: AppConfig, sections: tuple[str, ...] | None = None) -> str:
     return _SCHEMA.render(cfg, sections, comments="inline")
 
 
-__all__ = ["AppConfig", "CameraConfig", "GnssConfig", "ImuConfig", "KeySpec", "PowerConfig",
+__all__ = ["AppConfig", "CameraConfig", "GnssConfig", "ImuConfig", "KeySpec", "LocalizationConfig", "MapConfig",
+           "PerceptionConfig", "PowerConfig", "SimulationConfig", "WheelConfig",
            "SECTIONS", "VehicleConfig", "config_from_dict", "default_config", "format_value",
            "key_spec", "load_config", "loads_config", "schema_keys", "to_toml",
            "with_values"]

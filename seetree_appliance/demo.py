@@ -31,7 +31,7 @@ from seetree_appliance.odometry.increments import ODOMETRY_SOURCES
 from seetree_appliance.orchard.model import OrchardMap
 from seetree_appliance.sim.config import SimConfig
 from seetree_appliance.sim.run import simulate_run
-from seetree_appliance.sim.trajectory import Trajectory, headland_turn
+from seetree_appliance.sim.trajectory import Trajectory, demo_drive
 from seetree_appliance.sim.world import HEADLAND, World
 
 START_AREAS_M2 = (900, 100)
@@ -75,20 +75,6 @@ class DemoOptions:
 
 
 # -- the drive --------------------------------------------------------------------------------
-
-def demo_drive(world: World, rng: np.random.Generator, row_lead_m: float = 40.0,
-               next_row_m: float = 25.0) -> Trajectory:
-    """A stretch of one interior alley, a headland turn and a stretch of the adjacent alley."""
-    interior = list(world.interior_alleys) or [0]
-    alley = int(interior[rng.integers(len(interior))])
-    nxt = alley + 1 if alley + 1 < max(world.n_alleys - 1, 2) else alley - 1
-    a, b = world.alleys[alley], world.alleys[nxt]
-    clear = world.config.world.headland_clearance_m
-    lead_in = min(row_lead_m, a.end_u_m - a.start_u_m + clear)
-    lead_out = min(next_row_m, b.end_u_m - b.start_u_m + clear)
-    end = int(rng.choice([-1, 1]))
-    return headland_turn(world, alley, nxt, rng, lead_in_m=lead_in, lead_out_m=lead_out, end=end)
-
 
 def start_area(world: World, run: RunData, area_m2: int, rng: np.random.Generator) -> StartArea:
     """The protocol's start areas at the first frame: rotated with the rows, headings within

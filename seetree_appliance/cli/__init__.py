@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "seetree_appliance.cli.flash_cmd",
     "seetree_appliance.cli.bag_cmd",
     "seetree_appliance.cli.doctor_cmd",
+    "seetree_appliance.cli.run_cmd",
 )
 
 

@@ -53,7 +53,10 @@ class SimulatedRig:
     @classmethod
     def from_map(cls, orchard_map: OrchardMap, seed: int = 0, *, alley: int | None = None, direction: int = 1,
                  sim_config: SimConfig | None = None, camera_preset: str = "848x480@15",
-                 devices: tuple[str, ...] = DEVICES) -> "SimulatedRig":
+                 devices: tuple[str, ...] = DEVICES, drive: str = "traversal",
+                 row_lead_m: float = 40.0, next_row_m: float = 25.0) -> "SimulatedRig":
+        """`drive`: "traversal" (one alley end to end) or "demo" (the last `row_lead_m` of an
+        alley, a headland turn, and `next_row_m` into the next alley: demo.demo_drive)."""
         from seetree_appliance.sim.render.scene import Scene
         from seetree_appliance.sim.run import simulate_run
         from seetree_appliance.sim.trajectory import row_traversal
@@ -65,10 +68,17 @@ class SimulatedRig:
         sim_config = sim_config or SimConfig.default()
         r_world, r_scene, r_traj, r_run = np.random.default_rng([seed, 23]).spawn(4)
         world = World.from_map(orchard_map, sim_config, r_world)
-        if alley is None:
-            alleys = world.interior_alleys or tuple(range(world.n_alleys))
-            alley = alleys[len(alleys) // 2]
-        traj = row_traversal(world, alley, direction, r_traj)
+        if drive == "demo":
+            from seetree_appliance.sim.trajectory import demo_drive
+
+            traj = demo_drive(world, r_traj, row_lead_m, next_row_m)
+        elif drive == "traversal":
+            if alley is None:
+                alleys = world.interior_alleys or tuple(range(world.n_alleys))
+                alley = alleys[len(alleys) // 2]
+            traj = row_traversal(world, alley, direction, r_traj)
+        else:
+            raise ValueError(f"unknown drive {drive!r}; use traversal or demo")
         run = simulate_run(world, traj, sim_config, r_run)
         rig = cls(world, run, devices=tuple(devices))
         if "camera" in devices:

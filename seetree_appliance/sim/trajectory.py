@@ -252,4 +252,18 @@ def standard_turns(world: World, n: int = 43, rng: np.random.Generator | None = 
 
 
 __all__ = ["HEADLAND", "TRAVERSAL", "TURN", "Trajectory", "row_traversal", "headland_turn",
-           "standard_traversals", "standard_turns", "turn_candidates", "wrap_angle"]
+           "standard_traversals", "standard_turns", "turn_candidates", "wrap_angle", "demo_drive"]
+
+
+def demo_drive(world: World, rng: np.random.Generator, row_lead_m: float = 40.0,
+               next_row_m: float = 25.0) -> Trajectory:
+    """A stretch of one interior alley, a headland turn and a stretch of the adjacent alley."""
+    interior = list(world.interior_alleys) or [0]
+    alley = int(interior[rng.integers(len(interior))])
+    nxt = alley + 1 if alley + 1 < max(world.n_alleys - 1, 2) else alley - 1
+    a, b = world.alleys[alley], world.alleys[nxt]
+    clear = world.config.world.headland_clearance_m
+    lead_in = min(row_lead_m, a.end_u_m - a.start_u_m + clear)
+    lead_out = min(next_row_m, b.end_u_m - b.start_u_m + clear)
+    end = int(rng.choice([-1, 1]))
+    return headland_turn(world, alley, nxt, rng, lead_in_m=lead_in, lead_out_m=lead_out, end=end)

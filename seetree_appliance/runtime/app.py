@@ -1,0 +1,302 @@
+"""The appliance: assembles sensors, perception, the filter owner loop and the outputs from a config.
+
+    app = Appliance.from_config_file("/etc/seetree/seetree.toml")
+    app.start()
+    app.wait(duration_s=None)      # until stop() (SIGTERM), the simulated drive's end, or a duration
+    summary = app.stop()           # idempotent; every part is stopped even if one fails
+
+Devices whose config says `source = "sim"` come from one simulated drive (`sim/rig.py`),
+read by the same real drivers. With simulated devices the appliance also knows the truth,
+and its live lines and summary give the error against it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from seetree_appliance.config import AppConfig, load_config
+from seetree_appliance.errors import ConfigError, SeeTreeError
+from seetree_appliance.localization.params import CameraView, FilterParams, StartArea
+from seetree_appliance.runtime.live_odometry import USES_IMU
+from seetree_appliance.runtime.owner import FilterOwner
+from seetree_appliance.runtime.perception_worker import CameraMount, PerceptionWorker
+from seetree_appliance.runtime.status import ApplianceStatus, StatusHub
+from seetree_appliance.sensors.thread import SampleQueue, SensorThread
+
+logger = logging.getLogger("seetree.runtime")
+
+QUEUE_SIZES = {"camera": 2, "gnss": 64, "imu": 512, "wheel": 512}
+FIRST_FIX_WAIT_S = 5.0  # after the first frame, how long to wait for a GNSS fix before the configured area
+SUCCESS_RADIUS_M = 0.5
+
+
+class StartPolicy:
+    """Where the filter starts: the first GNSS fix (a gnss_area_side_m square, the paper's 100 m2,
+    along the rows, both directions), else the configured area once no fix came within
+    FIRST_FIX_WAIT_S of the first frame."""
+
+    def __init__(self, cfg: AppConfig, orchard_map, clock: Callable[[], float]) -> None:
+        self.cfg = cfg
+        self.map = orchard_map
+        self._clock = clock
+        self._first_call_s: float | None = None
+        axis = next(iter(orchard_map.row_axes.values()))
+        self.row_heading_rad = axis.heading_rad
+
+    def _area(self, x: float, y: float, side: float, reason: str) -> tuple[StartArea, str]:
+        h = self.row_heading_rad
+        return StartArea(x, y, side, side, h, h, math.radians(10.0), True), reason
+
+    def __call__(self, owner: FilterOwner) -> tuple[StartArea, str] | None:
+        now = self._clock()
+        if self._first_call_s is None:
+            self._first_call_s = now
+        loc = self.cfg.localization
+        if owner.first_fix_xy is not None:
+            return self._area(*owner.first_fix_xy, loc.gnss_area_side_m, "first GNSS fix")
+        if self.cfg.gnss.source != "none" and now - self._first_call_s < FIRST_FIX_WAIT_S:
+            return None
+        if loc.start_area == "point":
+            x, y = loc.start_x_m, loc.start_y_m
+        else:
+            xy = self.map.xy_m
+            x, y = float((xy[:, 0].min() + xy[:, 0].max()) / 2), float((xy[:, 1].min() + xy[:, 1].max()) / 2)
+        return self._area(x, y, loc.start_side_m, "configured area")
+
+
+class Appliance:
+    def __init__(self, cfg: AppConfig, source: str = "<config>", *, clock: Callable[[], float] = time.monotonic,
+                 emit: Callable[[str], None] | None = None, print_interval_s: float = 1.0) -> None:
+        from seetree_appliance.orchard.importers import load_any
+
+        self.cfg = cfg
+        self.source = source
+        self._clock = clock
+        self.emit = emit
+        self.print_interval_s = print_interval_s
+        self.map = load_any(cfg.map.path)
+        self.hub = StatusHub()
+        self._stopped = False
+        self._stop_event = threading.Event()
+        self.rig = self._build_rig()
+        self.threads = self._build_sensor_threads()
+        self.mount = CameraMount(cfg.camera.lever_arm_x_m, cfg.camera.lever_arm_y_m, math.radians(cfg.camera.yaw_deg))
+        self.observations = SampleQueue(8)
+        self.perception = self._build_perception()
+        self.owner = self._build_owner()
+        self.track: list[tuple[float, float, float, bool, float | None]] = []  # (t, x, y, converged, error)
+        self._last_print_s = -1e9
+        self._t0: float | None = None
+        self.hub.subscribe(self._on_status)
+
+    @classmethod
+    def from_config_file(cls, path: str, **kwargs) -> "Appliance":
+        return cls(load_config(path), path, **kwargs)
+
+    # -- assembly --------------------------------------------------------------------------
+    def _sim_devices(self) -> tuple[str, ...]:
+        c = self.cfg
+        pairs = (("camera", c.camera.source), ("gnss", c.gnss.source), ("imu", c.imu.source), ("wheel", c.wheel.source))
+        return tuple(name for name, src in pairs if src == "sim")
+
+    def _build_rig(self):
+        devices = self._sim_devices()
+        if not devices:
+            return None
+        from seetree_appliance.sim.config import SimConfig
+        from seetree_appliance.sim.rig import SimulatedRig
+
+        base = SimConfig.default()
+        cam = self.cfg.camera
+        # The simulated camera sits where the config says the real one does.
+        sim_cam = replace(base.camera, mount_x_m=cam.lever_arm_x_m, mount_y_m=cam.lever_arm_y_m,
+                          mount_yaw_deg=cam.yaw_deg, fps=float(cam.fps))
+        sim = self.cfg.simulation
+        return SimulatedRig.from_map(self.map, seed=sim.seed, sim_config=replace(base, camera=sim_cam),
+                                     camera_preset=f"{cam.width_px}x{cam.height_px}@{cam.fps}", devices=devices,
+                                     drive=sim.drive, row_lead_m=sim.row_lead_m, next_row_m=sim.next_row_m)
+
+    def _build_sensor_threads(self) -> dict[str, SensorThread]:
+        c = self.cfg
+        sim = self.rig.driver_sources() if self.rig is not None else {}
+        sources: dict[str, Any] = {}
+        if c.camera.source == "realsense":
+            from seetree_appliance.sensors.realsense import RealSenseSource
+
+            sources["camera"] = RealSenseSource(f"{c.camera.width_px}x{c.camera.height_px}@{c.camera.fps}",
+                                                serial=c.camera.serial or None)
+        if c.gnss.source == "serial":
+            from seetree_appliance.sensors.gnss_nmea import GnssNmeaSource
+
+            sources["gnss"] = GnssNmeaSource(c.gnss.device, c.gnss.baud)
+        if c.imu.source == "bno085":
+            from seetree_appliance.sensors.bno08x import Bno08xSource
+
+            sources["imu"] = Bno08xSource.from_config(c.imu)
+        if c.wheel.source in ("udp", "serial"):
+            from seetree_appliance.sensors.wheel import WheelSource
+
+            sources["wheel"] = WheelSource(c.wheel.url)
+        sources.update(sim)
+        if "camera" not in sources:
+            raise ConfigError(self.source, "the appliance needs a camera", section="camera", key="source")
+        return {name: SensorThread(src, queue_size=QUEUE_SIZES[name]) for name, src in sources.items()}
+
+    def _build_perception(self) -> PerceptionWorker:
+        from seetree_appliance.perception import Segmenter, SegmenterConfig
+
+        p = self.cfg.perception
+        providers = tuple(s.strip() for s in p.providers.split(",") if s.strip())
+        segmenter = Segmenter(p.model, SegmenterConfig(providers=providers, source=self.source))
+        vo = None if p.visual_odometry == "none" else p.visual_odometry
+        if self.cfg.localization.odometry == "visual" and vo is None:
+            raise ConfigError(self.source, "odometry = visual needs [perception] visual_odometry = orb or sift",
+                              section="localization", key="odometry")
+        return PerceptionWorker(self.threads["camera"].queue, self.observations, self.mount, segmenter,
+                                visual_odometry=vo, clock=self._clock)
+
+    def _filter_params(self, odometry: str) -> FilterParams:
+        cam = self.cfg.camera
+        view = replace(CameraView(), mount_x_m=cam.lever_arm_x_m, mount_y_m=cam.lever_arm_y_m,
+                       mount_yaw_rad=math.radians(cam.yaw_deg), max_depth_m=cam.max_depth_m)
+        return FilterParams.for_odometry(odometry, camera=view,
+                                         particle_density_per_m2=self.cfg.localization.particle_density_per_m2)
+
+    def _build_owner(self) -> FilterOwner:
+        from seetree_appliance.localization.filter import ParticleFilter
+        from seetree_appliance.orchard.nearest import GridIndex
+
+        odometry = self.cfg.localization.odometry
+        needed = {"wheel": ("wheel",), "wheel_imu": ("wheel", "imu"), "gnss": ("gnss", "imu"),
+                  "visual": ("imu",)}[odometry]
+        missing = [n for n in needed if n not in self.threads]
+        if missing:
+            raise ConfigError(self.source, f"odometry = {odometry} needs {', '.join(missing)}, which is off",
+                              section="localization", key="odometry")
+        grid = GridIndex.build(self.map.xy_m)
+        seed_rng = np.random.default_rng(self.cfg.simulation.seed if self.rig is not None else None)
+        shared: dict[str, Any] = {}
+
+        def factory(source: str) -> ParticleFilter:
+            pf = ParticleFilter(self.map, self._filter_params(source), np.random.default_rng(seed_rng.integers(2**63)),
+                                grid=grid, view_table=shared.get("view"))
+            shared["view"] = pf.view_table  # the view table depends only on the map and the camera
+            return pf
+
+        queues = {name: t.queue for name, t in self.threads.items() if name != "camera"}
+        required = ("camera",) + needed
+        return FilterOwner(self.map, factory, odometry, self.hub, self.observations, queues, self.sensor_stats,
+                           StartPolicy(self.cfg, self.map, self._clock), required_sensors=required, clock=self._clock)
+
+    def sensor_stats(self) -> dict[str, dict]:
+        return {name: t.stats() for name, t in self.threads.items()}
+
+    # -- running ---------------------------------------------------------------------------
+    def start(self) -> "Appliance":
+        self._t0 = self._clock()
+        if self.rig is not None:
+            self.rig.start()
+        for t in self.threads.values():
+            t.start()
+        self.perception.start()
+        self.owner.start()
+        logger.info("appliance started: map %s (%d objects), odometry %s, devices %s%s", self.cfg.map.path,
+                    len(self.map), self.cfg.localization.odometry, ", ".join(self.threads),
+                    f" (simulated: {', '.join(self._sim_devices())})" if self.rig is not None else "")
+        return self
+
+    def request_stop(self) -> None:
+        """From a signal handler or another thread: `wait` returns soon after."""
+        self._stop_event.set()
+
+    def drive_remaining_s(self) -> float | None:
+        if self.rig is None or self._t0 is None:
+            return None
+        return self.rig.run.truth.duration_s - (self._clock() - self._t0)
+
+    def wait(self, duration_s: float | None = None) -> None:
+        """Until request_stop(), `duration_s`, or (simulated) the end of the drive."""
+        while not self._stop_event.wait(0.2):
+            if self.owner.error is not None:
+                raise SeeTreeError(f"the filter loop failed: {self.owner.error}")
+            elapsed = self._clock() - (self._t0 or self._clock())
+            if duration_s is not None and elapsed >= duration_s:
+                return
+            remaining = self.drive_remaining_s()
+            if remaining is not None and remaining <= 0.5:
+                return
+
+    def stop(self) -> dict:
+        """Stop everything (idempotent; every part even if one fails) and return the summary."""
+        if self._stopped:
+            return self.summary()
+        self._stopped = True
+        problems = []
+        for name, stop in (("filter loop", self.owner.stop), ("perception", self.perception.stop),
+                           *((f"sensor {n}", t.stop) for n, t in self.threads.items()),
+                           ("simulated devices", (self.rig.stop if self.rig is not None else (lambda: True)))):
+            try:
+                if stop() is False:
+                    problems.append(f"{name} did not stop in time")
+            except Exception as exc:  # keep stopping the rest; report after
+                problems.append(f"{name}: {exc}")
+        for p in problems:
+            logger.warning("shutdown: %s", p)
+        return self.summary()
+
+    # -- truth (simulated devices only), live lines, summary --------------------------------
+    def truth_xy_at(self, t_s: float) -> tuple[float, float] | None:
+        if self.rig is None or self._t0 is None:
+            return None
+        s = self.rig.run.truth.sample(np.array([max(0.0, t_s - self._t0)]))
+        return float(s["x_m"][0]), float(s["y_m"][0])
+
+    def _on_status(self, status: ApplianceStatus) -> None:
+        err = None
+        now = self._clock()
+        if status.x_m is not None:
+            truth = self.truth_xy_at(now)
+            if truth is not None:
+                err = math.hypot(status.x_m - truth[0], status.y_m - truth[1])
+            self.track.append((now, status.x_m, status.y_m, status.converged, err))
+        if self.emit is not None and now - self._last_print_s >= self.print_interval_s:
+            self._last_print_s = now
+            t = now - (self._t0 or now)
+            if status.x_m is None:
+                self.emit(f"t={t:6.1f} s  {status.status_line}")
+            else:
+                where = f"row {status.row} tree {status.tree_id}" if status.converged else "not converged"
+                e = f"  error {err:5.2f} m" if err is not None else ""
+                self.emit(f"t={t:6.1f} s  {status.state:10s} x={status.x_m:8.2f} y={status.y_m:8.2f} "
+                          f"sd={max(status.sd_x_m, status.sd_y_m):5.2f} m  {where}{e}  "
+                          f"particles {status.n_particles}")
+
+    def summary(self) -> dict:
+        out: dict[str, Any] = {"frames": self.owner.frames, "state": self.owner.state,
+                               "started_from": self.owner.started_from, **self.owner.latency_summary(),
+                               "perception": self.perception.stats(),
+                               "sensors": {n: {k: s[k] for k in ("samples", "rate_hz", "errors", "drops")}
+                                           for n, s in self.sensor_stats().items()}}
+        conv = next((i for i, tr in enumerate(self.track) if tr[3]), None)
+        if conv is not None and self._t0 is not None:
+            t_conv = self.track[conv][0]
+            out["time_to_convergence_s"] = round(t_conv - self._t0, 2)
+            if self.rig is not None:
+                truth = self.rig.run.truth.sample(np.array([t_conv - self._t0]))
+                out["distance_to_convergence_m"] = round(float(truth["distance_m"][0]), 2)
+            errs = np.array([tr[4] for tr in self.track[conv:] if tr[4] is not None])
+            if errs.size:
+                out.update(error_at_convergence_m=round(float(errs[0]), 3),
+                           error_after_convergence_p95_m=round(float(np.percentile(errs, 95)), 3),
+                           error_after_convergence_median_m=round(float(np.median(errs)), 3),
+                           within_radius_after_convergence=round(float(np.mean(errs <= SUCCESS_RADIUS_M)), 3),
+                           final_error_m=round(float(errs[-1]), 3))
+        return out

@@ -1,0 +1,144 @@
+"""Odometry increments between two camera frames, from live samples (the online twin of
+odometry/increments.py, which works on whole recorded arrays).
+
+Samples are kept for `history_s` on one clock: their receipt stamps (time.monotonic, or the
+clock a test injects). `increment(source, t0, t1)` gives the forward distance and heading
+change between t0 and t1 for one of the four sources, as `odometry.increments` defines them:
+
+- `wheel`: wheel speed and wheel yaw rate, integrated (trapezoid) over [t0, t1];
+- `wheel_imu`: wheel distance, heading change from the IMU yaw;
+- `gnss`: the displacement between the latest fixes at t0 and t1 projected on the mean IMU
+  heading (the along-heading component only, rejecting jitter), heading change from the IMU;
+- `visual`: the visual-odometry steps of the frames in (t0, t1], heading change from the IMU.
+
+None means the source cannot give the increment (no samples covering the interval yet).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from seetree_appliance.odometry.increments import ODOMETRY_SOURCES
+
+USES_IMU = {"wheel": False, "wheel_imu": True, "gnss": True, "visual": True}
+
+
+@dataclass(frozen=True)
+class Increment:
+    distance_m: float
+    dheading_rad: float
+    noise_scale: float = 1.0  # > 1 where the source was bridged (a VO failure)
+
+
+class LiveOdometry:
+    def __init__(self, history_s: float = 20.0) -> None:
+        self.history_s = history_s
+        self._wheel: deque = deque()  # (t, v, w)
+        self._imu: deque = deque()  # (t, unwrapped yaw)
+        self._gnss: deque = deque()  # (t, x, y)
+        self._vo: deque = deque()  # (t, forward_m or nan)
+        self._last_vo_speed = 0.0
+        self._unwrap_last: float | None = None
+
+    # -- feeding ---------------------------------------------------------------------------
+    def add_wheel(self, t_s: float, speed_mps: float, yaw_rate_rps: float) -> None:
+        self._wheel.append((t_s, speed_mps, yaw_rate_rps))
+        self._trim(self._wheel, t_s)
+
+    def add_imu(self, t_s: float, heading_rad: float) -> None:
+        if self._unwrap_last is None:
+            unwrapped = heading_rad
+        else:
+            unwrapped = self._unwrap_last + (heading_rad - self._unwrap_last + math.pi) % (2 * math.pi) - math.pi
+        self._unwrap_last = unwrapped
+        self._imu.append((t_s, unwrapped))
+        self._trim(self._imu, t_s)
+
+    def add_gnss(self, t_s: float, x_m: float, y_m: float) -> None:
+        self._gnss.append((t_s, x_m, y_m))
+        self._trim(self._gnss, t_s)
+
+    def add_vo(self, t_s: float, forward_m: float) -> None:
+        self._vo.append((t_s, forward_m))
+        self._trim(self._vo, t_s)
+
+    def _trim(self, q: deque, now: float) -> None:
+        while q and now - q[0][0] > self.history_s:
+            q.popleft()
+
+    # -- reading ---------------------------------------------------------------------------
+    def imu_heading_at(self, t_s: float) -> float | None:
+        """The IMU's map heading at `t_s` (wrapped), interpolated; None without samples."""
+        y = self._imu_yaw(t_s)
+        return None if y is None else (y + math.pi) % (2 * math.pi) - math.pi
+
+    def latest_gnss(self) -> tuple[float, float, float] | None:
+        return self._gnss[-1] if self._gnss else None
+
+    def _imu_yaw(self, t_s: float) -> float | None:
+        if not self._imu:
+            return None
+        t, yaw = np.array(self._imu).T
+        return float(np.interp(t_s, t, yaw))
+
+    def _imu_dheading(self, t0: float, t1: float) -> float | None:
+        a, b = self._imu_yaw(t0), self._imu_yaw(t1)
+        return None if a is None or b is None else b - a
+
+    def _wheel_integrals(self, t0: float, t1: float) -> tuple[float, float] | None:
+        if len(self._wheel) < 2 or self._wheel[-1][0] < t0:
+            return None
+        t, v, w = np.array(self._wheel).T
+        grid = np.concatenate([[t0], t[(t > t0) & (t < t1)], [t1]])
+        vv, ww = np.interp(grid, t, v), np.interp(grid, t, np.nan_to_num(w))
+        dt = np.diff(grid)
+        return float(np.sum(0.5 * (vv[1:] + vv[:-1]) * dt)), float(np.sum(0.5 * (ww[1:] + ww[:-1]) * dt))
+
+    def _gnss_at(self, t_s: float) -> tuple[float, float] | None:
+        last = None
+        for s in self._gnss:  # newest fix at or before t_s (causal, as the recorded version)
+            if s[0] <= t_s:
+                last = s
+            else:
+                break
+        return None if last is None else (last[1], last[2])
+
+    def increment(self, source: str, t0: float, t1: float) -> Increment | None:
+        if source not in ODOMETRY_SOURCES:
+            raise ValueError(f"unknown odometry source {source!r}")
+        if t1 <= t0:
+            return Increment(0.0, 0.0)
+        if source in ("wheel", "wheel_imu"):
+            wheel = self._wheel_integrals(t0, t1)
+            if wheel is None:
+                return None
+            if source == "wheel":
+                return Increment(*wheel)
+            dh = self._imu_dheading(t0, t1)
+            return None if dh is None else Increment(wheel[0], dh)
+        dh = self._imu_dheading(t0, t1)
+        if dh is None:
+            return None
+        if source == "gnss":
+            a, b = self._gnss_at(t0), self._gnss_at(t1)
+            if a is None or b is None:
+                return None
+            mid = 0.5 * (self._imu_yaw(t0) + self._imu_yaw(t1))
+            return Increment((b[0] - a[0]) * math.cos(mid) + (b[1] - a[1]) * math.sin(mid), dh)
+        steps = [f for t, f in self._vo if t0 < t <= t1]
+        if not steps:
+            return None
+        share_s = (t1 - t0) / len(steps)  # each step covers one frame interval
+        total, scale = 0.0, 1.0
+        for f in steps:
+            if math.isfinite(f):
+                total += f
+                self._last_vo_speed = f / share_s
+            else:  # a VO failure: bridged with the last good speed and wider noise (as visual_increments)
+                total += self._last_vo_speed * share_s
+                scale = 3.0
+        return Increment(total, dh, scale)

@@ -1,0 +1,253 @@
+"""The filter owner loop: the one thread that touches the particle filter.
+
+Each iteration it
+1. moves every new GNSS, IMU and wheel sample from the sensor queues into `LiveOdometry`
+   (GNSS converted to the map frame), newest last;
+2. takes the perception worker's trunk observations in frame order, and per frame:
+   `predict` with the chosen odometry source's increment since the previous frame, then
+   `update` with the trunks (and the IMU heading for the sources that use it);
+3. publishes one `ApplianceStatus` on the hub;
+4. stamps `heartbeat_s`, which the watchdog reads: a loop that stops iterating stops the pings.
+
+Before the first update it waits for the sensors it needs, then initialises the filter from
+the start policy (`start_area_for`, given by the assembly). Commands from other threads
+(reset, a new start area, another odometry source) go through `commands` and are applied
+here, between frames.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from seetree_appliance.localization.filter import ParticleFilter
+from seetree_appliance.localization.params import StartArea
+from seetree_appliance.orchard.model import OrchardMap
+from seetree_appliance.runtime.live_odometry import USES_IMU, LiveOdometry
+from seetree_appliance.runtime.status import ApplianceStatus, SensorHealth, StatusHub
+from seetree_appliance.sensors.thread import SampleQueue
+
+logger = logging.getLogger("seetree.runtime")
+
+FRESH_LIMIT_S = {"camera": 1.0, "gnss": 1.5, "imu": 0.5, "wheel": 0.5}
+PARTICLE_SAMPLE = 500  # particles in each published snapshot (for the display)
+
+
+@dataclass(frozen=True)
+class Command:
+    kind: str  # "reset", "start_area", "odometry"
+    value: Any = None
+
+
+class FilterOwner:
+    def __init__(self, orchard_map: OrchardMap, filter_factory: Callable[[str], ParticleFilter],
+                 odometry_source: str, hub: StatusHub, observations: SampleQueue,
+                 sensor_queues: dict[str, SampleQueue], sensor_stats: Callable[[], dict[str, dict]],
+                 start_area_for: Callable[["FilterOwner"], tuple[StartArea, str] | None],
+                 *, required_sensors: tuple[str, ...] = ("camera",), clock: Callable[[], float] = time.monotonic,
+                 on_update: Callable[[ApplianceStatus, "FilterOwner"], None] | None = None) -> None:
+        self.map = orchard_map
+        self.filter_factory = filter_factory
+        self.odometry_source = odometry_source
+        self.hub = hub
+        self.observations = observations
+        self.sensor_queues = sensor_queues
+        self.sensor_stats = sensor_stats
+        self.start_area_for = start_area_for
+        self.required_sensors = required_sensors
+        self.on_update = on_update
+        self._clock = clock
+        self.odometry = LiveOdometry()
+        self.commands: queue.Queue[Command] = queue.Queue()
+        self.pf: ParticleFilter | None = None
+        self.first_fix_xy: tuple[float, float] | None = None
+        self.last_imu = None
+        self.last_gnss = None
+        self._last_frame_s: float | None = None
+        self._seq = 0
+        self.heartbeat_s = clock()
+        self.hang = threading.Event()  # tests: make the loop hang (the watchdog must notice)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="filter-owner", daemon=True)
+        self.frames = 0
+        self.latency_ms: list[float] = []
+        self.state = "waiting_for_sensors"
+        self.started_from = ""
+        self.error: BaseException | None = None
+
+    # -- control ---------------------------------------------------------------------------
+    def start(self) -> "FilterOwner":
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> bool:
+        self._stop.set()
+        self.hang.clear()
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    # -- the loop --------------------------------------------------------------------------
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                while self.hang.is_set() and not self._stop.is_set():  # a hung loop: no heartbeat
+                    self._stop.wait(0.05)
+                self.heartbeat_s = self._clock()
+                self._apply_commands()
+                self._drain_sensors()
+                obs = self.observations.get(timeout_s=0.05)
+                if obs is None:
+                    if self.pf is None:
+                        self._publish(None)  # still waiting: the status says so
+                    continue
+                for o in [obs] + self.observations.drain():
+                    self._drain_sensors()
+                    self._on_frame(o)
+        except Exception as exc:  # recorded for the assembly: a dead owner loop must stop the watchdog
+            logger.exception("filter owner loop failed")
+            self.error = exc
+
+    def _apply_commands(self) -> None:
+        while True:
+            try:
+                cmd = self.commands.get_nowait()
+            except queue.Empty:
+                return
+            if cmd.kind == "reset":
+                self.pf = None
+                self._last_frame_s = None
+                logger.info("filter reset by command")
+            elif cmd.kind == "start_area":
+                self._initialize(cmd.value, "a start area from the display")
+            elif cmd.kind == "odometry":
+                self.odometry_source = str(cmd.value)
+                logger.info("odometry source now %s", self.odometry_source)
+
+    def _drain_sensors(self) -> None:
+        for s in self.sensor_queues.get("imu", SampleQueue(1)).drain():
+            self.odometry.add_imu(s.receipt_s, s.heading_map_rad)
+            self.last_imu = s
+        for s in self.sensor_queues.get("wheel", SampleQueue(1)).drain():
+            self.odometry.add_wheel(s.receipt_s, s.speed_mps, s.yaw_rate_rps)
+        for s in self.sensor_queues.get("gnss", SampleQueue(1)).drain():
+            if s.lat_deg is None or s.lon_deg is None or s.fix_quality == 0:
+                continue
+            x, y = self.map.frame.to_xy(s.lon_deg, s.lat_deg)
+            self.odometry.add_gnss(s.receipt_s, float(x), float(y))
+            self.last_gnss = s
+            if self.first_fix_xy is None:
+                self.first_fix_xy = (float(x), float(y))
+
+    def _initialize(self, area: StartArea, reason: str) -> None:
+        self.pf = self.filter_factory(self.odometry_source)
+        self.pf.initialize(area)
+        self.started_from = reason
+        logger.info("filter initialised from %s: %d particles in %.0f m2 at (%.1f, %.1f)", reason,
+                    self.pf.n_particles, area.area_m2, area.centre_x_m, area.centre_y_m)
+
+    def _on_frame(self, obs) -> None:
+        t = obs.receipt_s
+        self.odometry.add_vo(t, obs.vo_forward_m)
+        if self.pf is None:
+            picked = self.start_area_for(self)
+            if picked is None:  # not enough to start from yet (e.g. waiting for the first GNSS fix)
+                self._publish(obs)
+                return
+            self._initialize(*picked)
+            self._last_frame_s = t
+        pf = self.pf
+        if self._last_frame_s is not None and t > self._last_frame_s:
+            inc = self.odometry.increment(self.odometry_source, self._last_frame_s, t)
+            if inc is not None:
+                pf.predict(inc.distance_m, inc.dheading_rad, t - self._last_frame_s, noise_scale=inc.noise_scale)
+            else:
+                # No odometry over this interval: widen the cloud as if 0.5 m/s unknown motion.
+                pf.predict(0.0, 0.0, t - self._last_frame_s, noise_scale=3.0)
+        self._last_frame_s = t
+        heading = self.odometry.imu_heading_at(t) if USES_IMU[self.odometry_source] else None
+        pf.update(obs.xy_m, obs.width_m, obs.is_post, heading)
+        self.frames += 1
+        status = self._publish(obs)
+        self.latency_ms.append((self._clock() - t) * 1e3)
+        if len(self.latency_ms) > 5000:
+            del self.latency_ms[:2500]
+        if self.on_update is not None:
+            self.on_update(status, self)
+
+    # -- publishing ------------------------------------------------------------------------
+    def _health(self) -> tuple[SensorHealth, ...]:
+        out = []
+        for name, s in self.sensor_stats().items():
+            age = s.get("last_sample_age_s")
+            out.append(SensorHealth(name, s.get("state", "?"), float(s.get("rate_hz", 0.0)), age,
+                                    int(s.get("errors", 0)), int(s.get("drops", 0)),
+                                    age is not None and age <= FRESH_LIMIT_S.get(name, 1.0)))
+        return tuple(out)
+
+    def _publish(self, obs) -> ApplianceStatus:
+        self._seq += 1
+        health = self._health()
+        pf = self.pf
+        fields: dict[str, Any] = dict(x_m=None, y_m=None, heading_rad=None, sd_x_m=None, sd_y_m=None,
+                                      sd_heading_rad=None, lat_deg=None, lon_deg=None, heading_true_deg=None,
+                                      row=None, tree_id=None, along_row_m=None, converged=False, n_particles=0)
+        if pf is None:
+            missing = [h.name for h in health if h.name in self.required_sensors and not h.fresh]
+            state = "waiting_for_sensors"
+            message = ("waiting for " + ", ".join(missing)) if missing else "waiting for the start position"
+            particles = ()
+        else:
+            est = pf.estimate()
+            lon, lat = self.map.frame.to_lonlat(est.x_m, est.y_m)
+            conv = self.map.frame.grid_convergence_rad(float(lon), float(lat))
+            # NMEA heading: clockwise from true north. Map heading: CCW from grid east.
+            true_deg = (90.0 - math.degrees(est.heading_rad - conv)) % 360.0
+            fields.update(x_m=est.x_m, y_m=est.y_m, heading_rad=est.heading_rad, sd_x_m=est.sd_x_m,
+                          sd_y_m=est.sd_y_m, sd_heading_rad=est.sd_heading_rad, lat_deg=float(lat),
+                          lon_deg=float(lon), heading_true_deg=true_deg, row=est.row, tree_id=est.tree_id,
+                          along_row_m=est.along_row_m, converged=est.converged, n_particles=est.n_particles)
+            stale = [h.name for h in health if h.name in self.required_sensors and not h.fresh]
+            state = "degraded" if stale else ("converged" if est.converged else "localizing")
+            message = ("stale: " + ", ".join(stale)) if stale else ""
+            particles = tuple(map(tuple, pf.particle_sample(PARTICLE_SAMPLE).round(3).tolist()))
+        self.state = state
+        speed = None
+        if self.last_gnss is not None and self.last_gnss.speed_mps is not None:
+            speed = float(self.last_gnss.speed_mps)
+        utc = None
+        if self.last_gnss is not None and self.last_gnss.device_time_s is not None:
+            utc = _utc_from_fix(self.last_gnss)
+        status = ApplianceStatus(seq=self._seq, monotonic_s=self._clock(), utc_s=utc, state=state,
+                                 speed_mps=speed, odometry_source=self.odometry_source, sensors=health,
+                                 message=message, particles_xyh=particles, **fields)
+        self.hub.publish(status)
+        return status
+
+    def latency_summary(self) -> dict:
+        lat = np.array(self.latency_ms[-2000:]) if self.latency_ms else np.array([np.nan])
+        return {"frames": self.frames, "latency_ms_median": round(float(np.nanmedian(lat)), 1),
+                "latency_ms_p95": round(float(np.nanpercentile(lat, 95)), 1)}
+
+
+def _utc_from_fix(fix) -> float | None:
+    """UNIX seconds of a fix: its RMC date plus its UTC seconds of the day, else today's date."""
+    import datetime as dt
+
+    try:
+        day = dt.date.fromisoformat(fix.date_utc) if fix.date_utc else dt.datetime.now(dt.timezone.utc).date()
+    except ValueError:
+        return None
+    midnight = dt.datetime(day.year, day.month, day.day, tzinfo=dt.timezone.utc).timestamp()
+    return midnight + float(fix.device_time_s)

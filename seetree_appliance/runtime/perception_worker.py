@@ -1,0 +1,150 @@
+"""The perception worker: camera frames -> trunk observations in the vehicle frame, in its own thread.
+
+It takes the NEWEST frame from the camera thread's queue (older ones are dropped and
+counted: the filter wants fresh detections, not a backlog), runs the ONNX segmenter and the
+width pipeline, optionally visual odometry on the same frame, and hands a frozen
+`TrunkObservations` to the owner loop's queue. The camera mount (lever arm and yaw from the
+config) takes the pipeline's camera-frame positions into the vehicle frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from seetree_appliance.errors import SeeTreeError
+from seetree_appliance.sensors.thread import SampleQueue
+
+logger = logging.getLogger("seetree.perception")
+
+
+@dataclass(frozen=True)
+class CameraMount:
+    x_m: float  # lens ahead of the vehicle origin
+    y_m: float  # lens left of the vehicle origin (right is negative)
+    yaw_rad: float  # optical axis from vehicle x, counter-clockwise (-pi/2 = facing right)
+
+    def to_vehicle(self, x_right_m: np.ndarray, z_m: np.ndarray) -> np.ndarray:
+        ax, ay = math.cos(self.yaw_rad), math.sin(self.yaw_rad)  # optical axis in the vehicle frame
+        rx, ry = math.sin(self.yaw_rad), -math.cos(self.yaw_rad)  # image right in the vehicle frame
+        x_right_m, z_m = np.asarray(x_right_m, float), np.asarray(z_m, float)
+        return np.column_stack([self.x_m + z_m * ax + x_right_m * rx,
+                                self.y_m + z_m * ay + x_right_m * ry]).reshape(-1, 2)
+
+    @property
+    def forward_axis_in_camera(self) -> tuple[float, float, float]:
+        """The vehicle's forward direction in camera axes (x right, y down, z optical), for VO."""
+        return (math.sin(self.yaw_rad), 0.0, math.cos(self.yaw_rad))
+
+
+@dataclass(frozen=True)
+class TrunkObservations:
+    receipt_s: float  # the frame's receipt stamp (the time the observations are of)
+    frame_number: int
+    xy_m: np.ndarray  # (n, 2) vehicle frame, read-only
+    width_m: np.ndarray  # (n,)
+    is_post: np.ndarray  # (n,) bool
+    vo_forward_m: float  # NaN without VO or where it failed
+    perception_ms: float
+
+
+class PerceptionWorker:
+    def __init__(self, frames: SampleQueue, out: SampleQueue, mount: CameraMount, segmenter: Any,
+                 *, visual_odometry: str | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+        self.frames = frames
+        self.out = out
+        self.mount = mount
+        self.segmenter = segmenter
+        self.visual_odometry = visual_odometry
+        self._clock = clock
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="perception", daemon=True)
+        self._pipeline = None
+        self._intrinsics_key = None
+        self._vo = None
+        self.processed = 0
+        self.skipped = 0  # frames dropped because a newer one was waiting
+        self.errors = 0
+        self.last_error = ""
+        self.ms: list[float] = []
+
+    def start(self) -> "PerceptionWorker":
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 1.0) -> bool:
+        self._stop.set()
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def stats(self) -> dict:
+        ms = self.ms[-200:]
+        return {"processed": self.processed, "skipped": self.skipped, "errors": self.errors,
+                "ms_median": round(float(np.median(ms)), 1) if ms else None, "last_error": self.last_error}
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            frame = self.frames.get(timeout_s=0.1)
+            if frame is None:
+                continue
+            newer = self.frames.drain()  # keep only the newest frame
+            if newer:
+                self.skipped += len(newer)
+                frame = newer[-1]
+            try:
+                self.out.put(self.process(frame))
+            except SeeTreeError as exc:  # a bad frame: count it, say why once, go on
+                self.errors += 1
+                if str(exc) != self.last_error:
+                    logger.warning("perception: %s", exc)
+                self.last_error = str(exc)
+
+    def _pipeline_for(self, frame):
+        from seetree_appliance.perception.width import WidthPipeline, WidthPipelineParams
+        from seetree_appliance.perception.width.geometry import Intrinsics
+
+        h, w = frame.depth_mm.shape
+        key = (w, h, frame.fx_px, frame.fy_px, frame.cx_px, frame.cy_px, frame.depth_scale_m_per_unit)
+        if key != self._intrinsics_key:  # the camera's own intrinsics (read from the device at open)
+            intr = Intrinsics(w, h, frame.fx_px, frame.fy_px, frame.cx_px, frame.cy_px,
+                              frame.depth_scale_m_per_unit, "camera device")
+            self._pipeline = WidthPipeline(WidthPipelineParams(intrinsics=intr), segmenter=self.segmenter)
+            if self.visual_odometry:
+                from seetree_appliance.odometry.visual import VisualOdometry
+                from seetree_appliance.odometry.visual_params import VisualOdometryParams
+
+                self._vo = VisualOdometry(intr, VisualOdometryParams(
+                    detector=self.visual_odometry, forward_axis_in_camera=self.mount.forward_axis_in_camera))
+            self._intrinsics_key = key
+        return self._pipeline
+
+    def process(self, frame) -> TrunkObservations:
+        t0 = self._clock()
+        pipeline = self._pipeline_for(frame)
+        result = pipeline.run(frame.rgb, frame.depth_mm, source=f"camera frame {frame.frame_number}")
+        trunks = result.trunks
+        xy = self.mount.to_vehicle([t.position_m[0] for t in trunks], [t.position_m[1] for t in trunks])
+        vo = float("nan")
+        if self._vo is not None:
+            vo = self._vo.step(frame.rgb, frame.depth_mm).along_track_m
+        ms = (self._clock() - t0) * 1e3
+        self.processed += 1
+        self.ms.append(ms)
+        if len(self.ms) > 1000:
+            del self.ms[:500]
+        xy.flags.writeable = False
+        widths = np.array([t.width_m for t in trunks], float)
+        posts = np.array([t.class_code == 1 for t in trunks], bool)
+        widths.flags.writeable = posts.flags.writeable = False
+        return TrunkObservations(frame.receipt_s, frame.frame_number, xy, widths, posts, vo, ms)

@@ -1,0 +1,70 @@
+"""Live odometry increments equal the recorded-array ones (odometry/increments.py) on a simulated drive."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from seetree_appliance.evaluation.simulated import rundata_from_sim
+from seetree_appliance.runtime.live_odometry import LiveOdometry
+from seetree_appliance.sim.blocks import block_map
+from seetree_appliance.sim.config import SimConfig
+from seetree_appliance.sim.run import simulate_run
+from seetree_appliance.sim.trajectory import standard_turns
+from seetree_appliance.sim.world import World
+
+
+@pytest.fixture(scope="module")
+def drive():
+    world = World.from_map(block_map(n_rows=4, trees_per_row=30), SimConfig.default(), np.random.default_rng(1))
+    traj = standard_turns(world, 1, np.random.default_rng(2))[0]  # a headland turn: heading changes a lot
+    sim = simulate_run(world, traj, world.config, np.random.default_rng(3))
+    return sim, rundata_from_sim(sim, "turn")
+
+
+def _live(sim) -> LiveOdometry:
+    odo = LiveOdometry(history_s=1e9)
+    events = ([(t, "w", i) for i, t in enumerate(sim.wheel.t_s)] + [(t, "i", i) for i, t in enumerate(sim.imu.t_s)]
+              + [(t, "g", i) for i, t in enumerate(sim.gnss.t_s)])
+    for t, kind, i in sorted(events):
+        if kind == "w":
+            odo.add_wheel(t, sim.wheel.v_mps[i], sim.wheel.yaw_rate_rps[i])
+        elif kind == "i":
+            odo.add_imu(t, sim.imu.yaw_rad[i])
+        else:
+            odo.add_gnss(t, sim.gnss.x_m[i], sim.gnss.y_m[i])
+    return odo
+
+
+@pytest.mark.parametrize("source", ["wheel", "wheel_imu", "gnss"])
+def test_live_increments_match_the_recorded_ones(drive, source):
+    sim, run = drive
+    odo = _live(sim)
+    t = run.frame_t_s
+    ref = run.increments[source]
+    k = np.arange(5, len(t), 7)
+    got = [odo.increment(source, t[i - 1], t[i]) for i in k]
+    assert all(g is not None for g in got)
+    assert np.allclose([g.distance_m for g in got], ref.distance_m[k], atol=1e-9)
+    assert np.allclose([g.dheading_rad for g in got], ref.dheading_rad[k], atol=1e-9)
+
+
+def test_visual_steps_are_used_and_failures_bridged():
+    odo = LiveOdometry()
+    for t in np.arange(0, 2.01, 0.01):
+        odo.add_imu(t, 0.1 * t)
+    odo.add_vo(0.1, 0.04)
+    odo.add_vo(0.2, float("nan"))
+    a = odo.increment("visual", 0.0, 0.1)
+    b = odo.increment("visual", 0.1, 0.2)
+    assert a.distance_m == pytest.approx(0.04) and a.noise_scale == 1.0
+    assert b.distance_m == pytest.approx(0.04) and b.noise_scale == 3.0  # bridged at the last speed
+    assert b.dheading_rad == pytest.approx(0.01)
+
+
+def test_no_samples_means_no_increment():
+    odo = LiveOdometry()
+    assert odo.increment("wheel_imu", 0.0, 0.1) is None
+    assert odo.imu_heading_at(0.0) is None
+    with pytest.raises(ValueError):
+        odo.increment("teleport", 0.0, 1.0)
