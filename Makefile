@@ -51,3 +51,72 @@ hardware: $(STAMP)
 	    echo "openscad $$f -> $(HW_STL)/$$(basename $$f .scad).stl"; \
 	    openscad --hardwarnings -q -o $(HW_STL)/$$(basename $$f .scad).stl $$f; \
 	done
+
+# --- On the Jetson: run, install, deploy, flash (docs/systemd.md) -------------------------------
+# `make run` is `make demo` on the real devices, in the foreground (stop the service first).
+# `make install` (as root, on the Jetson) puts a virtual environment with the package in
+# $(PREFIX)/.venv, the map/model files and the docs beside it, and the systemd unit, udev rules,
+# sysusers and tmpfiles entries in their directories; then creates the user, reloads udev and
+# systemd and enables the service. DESTDIR stages everything under another root instead (tests:
+# `make -n install DESTDIR=/tmp/x`); then nothing is applied to the running system. The venv is
+# built in place, so a staged one only runs from where it was built.
+# `make deploy HOST=user@jetson` copies this tree to the Jetson, runs `sudo make install` there and
+# restarts the service. `make flash` writes the GNSS receiver's settings (the service must be stopped).
+CONFIG       ?= /etc/seetree/seetree.toml
+PREFIX       ?= /opt/seetree
+DESTDIR      ?=
+UNITDIR      ?= /etc/systemd/system
+UDEVRULESDIR ?= /etc/udev/rules.d
+SYSUSERSDIR  ?= /usr/lib/sysusers.d
+TMPFILESDIR  ?= /usr/lib/tmpfiles.d
+# --system-site-packages: JetPack's TensorRT, CUDA onnxruntime and pyrealsense2 builds are system packages.
+VENV_FLAGS   ?= --system-site-packages
+PIP_FLAGS    ?=
+HOST         ?=
+REMOTE_DIR   ?= seetree-src
+GNSS_PORT    ?= /dev/seetree-gnss
+SEETREE      ?= $(BIN)/seetree
+PY_INSTALL   := $(DESTDIR)$(PREFIX)/.venv/bin/python
+
+# TensorRT caches its engines beside the model (models/trt_cache), but /opt is read-only to the
+# service (ProtectSystem=strict): the link sends the cache to /var/cache/seetree (CacheDirectory=).
+
+.PHONY: run install deploy flash
+
+run: $(STAMP)
+	$(BIN)/seetree run --config $(CONFIG)
+
+install:
+	install -d $(DESTDIR)$(PREFIX)/docs $(DESTDIR)$(PREFIX)/maps $(DESTDIR)$(PREFIX)/models \
+	    $(DESTDIR)$(UNITDIR) $(DESTDIR)$(UDEVRULESDIR) $(DESTDIR)$(SYSUSERSDIR) $(DESTDIR)$(TMPFILESDIR) \
+	    $(DESTDIR)$(dir $(CONFIG))
+	test -x $(PY_INSTALL) || $(PYTHON) -m venv $(VENV_FLAGS) $(DESTDIR)$(PREFIX)/.venv
+	$(PY_INSTALL) -m pip install --quiet $(PIP_FLAGS) .
+	install -m 0644 maps/*.geojson $(DESTDIR)$(PREFIX)/maps/
+	for f in models/*.onnx models/*.md; do [ ! -e "$$f" ] || install -m 0644 "$$f" $(DESTDIR)$(PREFIX)/models/; done
+	ln -sfn /var/cache/seetree/trt_cache $(DESTDIR)$(PREFIX)/models/trt_cache
+	install -m 0644 docs/systemd.md docs/hardware.md $(DESTDIR)$(PREFIX)/docs/
+	install -m 0644 systemd/seetree.service $(DESTDIR)$(UNITDIR)/seetree.service
+	install -m 0644 systemd/99-seetree.rules $(DESTDIR)$(UDEVRULESDIR)/99-seetree.rules
+	install -m 0644 systemd/seetree.sysusers $(DESTDIR)$(SYSUSERSDIR)/seetree.conf
+	install -m 0644 systemd/seetree.tmpfiles $(DESTDIR)$(TMPFILESDIR)/seetree.conf
+	test -e $(DESTDIR)$(CONFIG) || install -m 0644 seetree_appliance/data/configs/jetson.toml $(DESTDIR)$(CONFIG)
+	if [ -z "$(DESTDIR)" ]; then \
+	    systemd-sysusers $(SYSUSERSDIR)/seetree.conf && \
+	    systemd-tmpfiles --create $(TMPFILESDIR)/seetree.conf && \
+	    udevadm control --reload && udevadm trigger --action=add --subsystem-match=tty \
+	        --subsystem-match=usb --subsystem-match=i2c-dev --subsystem-match=video4linux && \
+	    systemctl daemon-reload && systemctl enable seetree.service; \
+	fi
+
+deploy:
+	$(if $(HOST),,$(error make deploy: say where, e.g. make deploy HOST=seetree@jetson.local))
+	rsync -az --delete --exclude .git --exclude .venv --exclude out --exclude '*.egg-info' \
+	    --exclude __pycache__ --exclude trt_cache ./ $(HOST):$(REMOTE_DIR)/
+	ssh $(HOST) 'cd $(REMOTE_DIR) && sudo make install && sudo systemctl restart seetree.service && \
+	    systemctl --no-pager --lines=5 status seetree.service'
+
+flash: $(if $(filter $(BIN)/seetree,$(SEETREE)),$(STAMP))
+	@if systemctl is-active --quiet seetree.service 2>/dev/null; then \
+	    echo "make flash: the seetree service holds the GNSS port: sudo systemctl stop seetree first"; exit 1; fi
+	$(SEETREE) flash gnss --port $(GNSS_PORT)
