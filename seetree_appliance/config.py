@@ -21,6 +21,7 @@ from typing import Any, Mapping
 
 from seetree_appliance import tomlschema
 from seetree_appliance.errors import ConfigError
+from seetree_appliance.runtime.watchdog import WatchdogConfig
 from seetree_appliance.tomlschema import KeySpec, format_value
 
 # A config key: its default, unit, inclusive range or allowed values, and a one-line doc.
@@ -188,6 +189,7 @@ class AppConfig:
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     wheel: WheelConfig = field(default_factory=WheelConfig)
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
 
 
 SECTIONS: dict[str, type] = {
@@ -201,6 +203,7 @@ SECTIONS: dict[str, type] = {
     "perception": PerceptionConfig,
     "wheel": WheelConfig,
     "simulation": SimulationConfig,
+    "watchdog": WatchdogConfig,
 }
 
 
@@ -240,6 +243,10 @@ def config_from_dict(data: Mapping[str, Any], path: str = "<dict>") -> AppConfig
 
 
 def _check_across_keys(cfg: AppConfig, path: str) -> None:
+    cfg.watchdog.check(path)
+    enabled = [name for name, src in (("camera", cfg.camera.source), ("gnss", cfg.gnss.source),
+                                      ("imu", cfg.imu.source), ("wheel", cfg.wheel.source)) if src != "none"]
+    cfg.watchdog.check_available(enabled, path)
     p = cfg.power
     if p.low_voltage_shutdown_v >= p.low_voltage_warn_v:
         raise ConfigError(path, f"must be below low_voltage_warn_v ({p.low_voltage_warn_v:g} V; "

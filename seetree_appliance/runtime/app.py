@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -96,6 +97,7 @@ class Appliance:
         self._last_print_s = -1e9
         self._t0: float | None = None
         self.hub.subscribe(self._on_status)
+        self._build_systemd()
 
     @classmethod
     def from_config_file(cls, path: str, **kwargs) -> "Appliance":
@@ -196,6 +198,28 @@ class Appliance:
         return FilterOwner(self.map, factory, odometry, self.hub, self.observations, queues, self.sensor_stats,
                            StartPolicy(self.cfg, self.map, self._clock), required_sensors=required, clock=self._clock)
 
+    def _build_systemd(self) -> None:
+        """READY=1 once every sensor has delivered, STATUS= per snapshot, and the watchdog."""
+        from seetree_appliance.runtime.watchdog import SystemdNotifier, Watchdog, ages_from_stats, status_subscriber
+
+        self.notifier = SystemdNotifier(status_min_interval_s=self.cfg.watchdog.status_min_interval_s,
+                                        clock=self._clock)
+        self.hub.subscribe(status_subscriber(self.notifier))
+        self.watchdog = Watchdog(self.notifier, self.cfg.watchdog, lambda: self.owner.heartbeat_s,
+                                 ages_from_stats(self.sensor_stats),
+                                 checks=(lambda: f"filter loop failed: {self.owner.error}" if self.owner.error else None,),
+                                 clock=self._clock)
+        self.ready_sent = False
+        # Fault injection for the tests and the fault suite: the filter loop hangs after N seconds.
+        hang = os.environ.get("SEETREE_FAULT_HANG_LOOP_AFTER_S")
+        self._hang_after_s = float(hang) if hang else None
+
+    def _check_ready(self) -> None:
+        if not self.ready_sent and all(t.stats()["samples"] > 0 for t in self.threads.values()):
+            self.ready_sent = True
+            self.notifier.ready(f"sensors up ({', '.join(self.threads)}); localizing")
+            logger.info("every sensor delivers: READY=1")
+
     def sensor_stats(self) -> dict[str, dict]:
         return {name: t.stats() for name, t in self.threads.items()}
 
@@ -208,6 +232,7 @@ class Appliance:
             t.start()
         self.perception.start()
         self.owner.start()
+        self.watchdog.start()
         logger.info("appliance started: map %s (%d objects), odometry %s, devices %s%s", self.cfg.map.path,
                     len(self.map), self.cfg.localization.odometry, ", ".join(self.threads),
                     f" (simulated: {', '.join(self._sim_devices())})" if self.rig is not None else "")
@@ -225,6 +250,11 @@ class Appliance:
     def wait(self, duration_s: float | None = None) -> None:
         """Until request_stop(), `duration_s`, or (simulated) the end of the drive."""
         while not self._stop_event.wait(0.2):
+            self._check_ready()
+            if self._hang_after_s is not None and self._clock() - (self._t0 or 0.0) >= self._hang_after_s:
+                if not self.owner.hang.is_set():
+                    logger.warning("fault injection: the filter loop hangs now")
+                    self.owner.hang.set()
             if self.owner.error is not None:
                 raise SeeTreeError(f"the filter loop failed: {self.owner.error}")
             elapsed = self._clock() - (self._t0 or self._clock())
@@ -239,8 +269,9 @@ class Appliance:
         if self._stopped:
             return self.summary()
         self._stopped = True
+        self.notifier.stopping()
         problems = []
-        for name, stop in (("filter loop", self.owner.stop), ("perception", self.perception.stop),
+        for name, stop in (("watchdog", self.watchdog.stop), ("filter loop", self.owner.stop), ("perception", self.perception.stop),
                            *((f"sensor {n}", t.stop) for n, t in self.threads.items()),
                            ("simulated devices", (self.rig.stop if self.rig is not None else (lambda: True)))):
             try:
