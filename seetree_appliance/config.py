@@ -21,6 +21,8 @@ from typing import Any, Mapping
 
 from seetree_appliance import tomlschema
 from seetree_appliance.errors import ConfigError
+from seetree_appliance.runtime.logs import LoggingSettings
+from seetree_appliance.runtime.recorder import RecordingSettings
 from seetree_appliance.runtime.watchdog import WatchdogConfig
 from seetree_appliance.tomlschema import KeySpec, format_value
 
@@ -190,6 +192,8 @@ class AppConfig:
     wheel: WheelConfig = field(default_factory=WheelConfig)
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
+    recording: RecordingSettings = field(default_factory=RecordingSettings)
+    logging: LoggingSettings = field(default_factory=LoggingSettings)
 
 
 SECTIONS: dict[str, type] = {
@@ -204,6 +208,8 @@ SECTIONS: dict[str, type] = {
     "wheel": WheelConfig,
     "simulation": SimulationConfig,
     "watchdog": WatchdogConfig,
+    "recording": RecordingSettings,
+    "logging": LoggingSettings,
 }
 
 
@@ -244,6 +250,8 @@ def config_from_dict(data: Mapping[str, Any], path: str = "<dict>") -> AppConfig
 
 def _check_across_keys(cfg: AppConfig, path: str) -> None:
     cfg.watchdog.check(path)
+    cfg.recording.check(path)
+    cfg.logging.check(path)
     enabled = [name for name, src in (("camera", cfg.camera.source), ("gnss", cfg.gnss.source),
                                       ("imu", cfg.imu.source), ("wheel", cfg.wheel.source)) if src != "none"]
     cfg.watchdog.check_available(enabled, path)

@@ -23,18 +23,25 @@ def register(subparsers) -> None:
 def _run(args) -> int:
     import signal
 
+    from seetree_appliance.config import load_config
     from seetree_appliance.errors import SeeTreeError
     from seetree_appliance.runtime.app import Appliance
+    from seetree_appliance.runtime.logs import StatsLine, setup_logging
 
     if args.duration is not None and not args.duration > 0:
         raise SeeTreeError(f"--duration must be > 0 s (got {args.duration})")
-    app = Appliance.from_config_file(args.config, emit=None if args.quiet else lambda line: print(line, flush=True),
-                                     print_interval_s=args.print_interval)
+    cfg = load_config(args.config)
+    setup_logging(cfg.logging)
+    app = Appliance(cfg, args.config, emit=None if args.quiet else lambda line: print(line, flush=True),
+                    print_interval_s=args.print_interval)
+    stats = StatsLine(app.stats_line, interval_s=cfg.logging.stats_interval_s)
     previous = {s: signal.signal(s, lambda *_: app.request_stop()) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         app.start()
+        stats.start()
         app.wait(args.duration)
     finally:
+        stats.stop()
         summary = app.stop()
         for s, handler in previous.items():
             signal.signal(s, handler)

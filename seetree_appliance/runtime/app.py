@@ -98,6 +98,11 @@ class Appliance:
         self._t0: float | None = None
         self.hub.subscribe(self._on_status)
         self._build_systemd()
+        self.recorder = None
+        if cfg.recording.enabled:
+            from seetree_appliance.runtime.recorder import Recorder
+
+            self.recorder = Recorder(cfg.recording.directory, cfg.recording)
 
     @classmethod
     def from_config_file(cls, path: str, **kwargs) -> "Appliance":
@@ -226,6 +231,9 @@ class Appliance:
     # -- running ---------------------------------------------------------------------------
     def start(self) -> "Appliance":
         self._t0 = self._clock()
+        if self.recorder is not None:
+            self.recorder.start()
+            self.recorder.attach(self.threads.values(), self.hub)
         if self.rig is not None:
             self.rig.start()
         for t in self.threads.values():
@@ -273,6 +281,7 @@ class Appliance:
         problems = []
         for name, stop in (("watchdog", self.watchdog.stop), ("filter loop", self.owner.stop), ("perception", self.perception.stop),
                            *((f"sensor {n}", t.stop) for n, t in self.threads.items()),
+                           ("recorder", (lambda: self.recorder.close(timeout_s=3.0)) if self.recorder else (lambda: True)),
                            ("simulated devices", (self.rig.stop if self.rig is not None else (lambda: True)))):
             try:
                 if stop() is False:
@@ -310,10 +319,26 @@ class Appliance:
                           f"sd={max(status.sd_x_m, status.sd_y_m):5.2f} m  {where}{e}  "
                           f"particles {status.n_particles}")
 
+    def stats_line(self) -> dict:
+        """The once-a-second key=value line (logs.StatsLine)."""
+        s = self.hub.latest()
+        out: dict[str, Any] = {"state": self.owner.state, "frames": self.owner.frames,
+                               "particles": s.n_particles if s else 0,
+                               "row": s.row if s and s.converged else "-", "tree": s.tree_id if s and s.converged else "-",
+                               "odometry": self.owner.odometry_source,
+                               "perception_ms": self.perception.stats()["ms_median"]}
+        for name, st in self.sensor_stats().items():
+            out[f"{name}_hz"] = st["rate_hz"]
+            out[f"{name}_err"] = st["errors"]
+        if self.recorder is not None:
+            out.update({f"rec_{k}": v for k, v in self.recorder.brief_stats().items()})
+        return out
+
     def summary(self) -> dict:
         out: dict[str, Any] = {"frames": self.owner.frames, "state": self.owner.state,
                                "started_from": self.owner.started_from, **self.owner.latency_summary(),
                                "perception": self.perception.stats(),
+                               "recording": self.recorder.stats() if self.recorder is not None else None,
                                "sensors": {n: {k: s[k] for k in ("samples", "rate_hz", "errors", "drops")}
                                            for n, s in self.sensor_stats().items()}}
         conv = next((i for i, tr in enumerate(self.track) if tr[3]), None)
