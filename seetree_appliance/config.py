@@ -21,8 +21,11 @@ from typing import Any, Mapping
 
 from seetree_appliance import tomlschema
 from seetree_appliance.errors import ConfigError
+from seetree_appliance.runtime.checkpoint import CheckpointSettings
+from seetree_appliance.runtime.gnss_health import GnssHealthSettings
 from seetree_appliance.runtime.logs import LoggingSettings
 from seetree_appliance.runtime.recorder import RecordingSettings
+from seetree_appliance.runtime.startup import StartupSettings
 from seetree_appliance.runtime.watchdog import WatchdogConfig
 from seetree_appliance.tomlschema import KeySpec, format_value
 
@@ -133,19 +136,10 @@ class MapConfig:
 
 @dataclass(frozen=True)
 class LocalizationConfig:
-    """[localization] The particle filter's odometry source and the configured start area."""
+    """[localization] The particle filter's odometry source (where it starts: [startup])."""
 
     odometry: str = _key("wheel_imu", choices=("wheel", "wheel_imu", "gnss", "visual"),
                          doc="odometry source for the motion model (docs/localization.md)")
-    start_area: str = _key("map_centre", choices=("map_centre", "point"),
-                           doc="the start area used without a checkpoint or GNSS fix: around the map's "
-                               "centre, or around start_x_m/start_y_m")
-    start_x_m: float = _key(0.0, unit="m", lo=-1e6, hi=1e6, doc="start area centre, map frame east (start_area = point)")
-    start_y_m: float = _key(0.0, unit="m", lo=-1e6, hi=1e6, doc="start area centre, map frame north (start_area = point)")
-    start_side_m: float = _key(30.0, unit="m", lo=2.0, hi=200.0, doc="side of the square configured start area")
-    gnss_area_side_m: float = _key(10.0, unit="m", lo=2.0, hi=100.0,
-                                   doc="side of the square start area around the first GNSS fix (the paper's 100 m2)")
-    particle_density_per_m2: float = _key(200.0, unit="1/m2", lo=10.0, hi=2000.0, doc="particles per m2 at start")
 
 
 @dataclass(frozen=True)
@@ -194,6 +188,9 @@ class AppConfig:
     watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
     recording: RecordingSettings = field(default_factory=RecordingSettings)
     logging: LoggingSettings = field(default_factory=LoggingSettings)
+    startup: StartupSettings = field(default_factory=StartupSettings)
+    checkpoint: CheckpointSettings = field(default_factory=CheckpointSettings)
+    gnss_health: GnssHealthSettings = field(default_factory=GnssHealthSettings)
 
 
 SECTIONS: dict[str, type] = {
@@ -210,6 +207,9 @@ SECTIONS: dict[str, type] = {
     "watchdog": WatchdogConfig,
     "recording": RecordingSettings,
     "logging": LoggingSettings,
+    "startup": StartupSettings,
+    "checkpoint": CheckpointSettings,
+    "gnss_health": GnssHealthSettings,
 }
 
 
@@ -252,6 +252,9 @@ def _check_across_keys(cfg: AppConfig, path: str) -> None:
     cfg.watchdog.check(path)
     cfg.recording.check(path)
     cfg.logging.check(path)
+    cfg.startup.validate(path)
+    cfg.checkpoint.validate(path)
+    cfg.gnss_health.validate(path)
     enabled = [name for name, src in (("camera", cfg.camera.source), ("gnss", cfg.gnss.source),
                                       ("imu", cfg.imu.source), ("wheel", cfg.wheel.source)) if src != "none"]
     cfg.watchdog.check_available(enabled, path)

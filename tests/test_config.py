@@ -117,7 +117,7 @@ def test_invalid_toml_and_missing_file(tmp_path):
 def test_schema_keys_are_section_dot_key_and_unique():
     keys = schema_keys()
     assert len(keys) == len(set(keys)) >= 30
-    assert all(re.fullmatch(r"[a-z]+\.[a-z0-9_]+", k) for k in keys)
+    assert all(re.fullmatch(r"[a-z][a-z_]*\.[a-z0-9_]+", k) for k in keys)
     assert {"camera.lever_arm_x_m", "camera.lever_arm_y_m", "camera.lever_arm_z_m", "camera.yaw_deg",
             "gnss.antenna_x_m", "gnss.antenna_y_m", "gnss.antenna_z_m", "imu.yaw_offset_deg",
             "imu.magnetic_declination_deg"} <= set(keys)

@@ -25,9 +25,8 @@ import numpy as np
 
 from seetree_appliance.config import AppConfig, load_config
 from seetree_appliance.errors import ConfigError, SeeTreeError
-from seetree_appliance.localization.params import CameraView, FilterParams, StartArea
-from seetree_appliance.runtime.live_odometry import USES_IMU
-from seetree_appliance.runtime.owner import FilterOwner
+from seetree_appliance.localization.params import CameraView, FilterParams
+from seetree_appliance.runtime.owner import FilterOwner, Supervision
 from seetree_appliance.runtime.perception_worker import CameraMount, PerceptionWorker
 from seetree_appliance.runtime.status import ApplianceStatus, StatusHub
 from seetree_appliance.sensors.thread import SampleQueue, SensorThread
@@ -37,40 +36,6 @@ logger = logging.getLogger("seetree.runtime")
 QUEUE_SIZES = {"camera": 2, "gnss": 64, "imu": 512, "wheel": 512}
 FIRST_FIX_WAIT_S = 5.0  # after the first frame, how long to wait for a GNSS fix before the configured area
 SUCCESS_RADIUS_M = 0.5
-
-
-class StartPolicy:
-    """Where the filter starts: the first GNSS fix (a gnss_area_side_m square, the paper's 100 m2,
-    along the rows, both directions), else the configured area once no fix came within
-    FIRST_FIX_WAIT_S of the first frame."""
-
-    def __init__(self, cfg: AppConfig, orchard_map, clock: Callable[[], float]) -> None:
-        self.cfg = cfg
-        self.map = orchard_map
-        self._clock = clock
-        self._first_call_s: float | None = None
-        axis = next(iter(orchard_map.row_axes.values()))
-        self.row_heading_rad = axis.heading_rad
-
-    def _area(self, x: float, y: float, side: float, reason: str) -> tuple[StartArea, str]:
-        h = self.row_heading_rad
-        return StartArea(x, y, side, side, h, h, math.radians(10.0), True), reason
-
-    def __call__(self, owner: FilterOwner) -> tuple[StartArea, str] | None:
-        now = self._clock()
-        if self._first_call_s is None:
-            self._first_call_s = now
-        loc = self.cfg.localization
-        if owner.first_fix_xy is not None:
-            return self._area(*owner.first_fix_xy, loc.gnss_area_side_m, "first GNSS fix")
-        if self.cfg.gnss.source != "none" and now - self._first_call_s < FIRST_FIX_WAIT_S:
-            return None
-        if loc.start_area == "point":
-            x, y = loc.start_x_m, loc.start_y_m
-        else:
-            xy = self.map.xy_m
-            x, y = float((xy[:, 0].min() + xy[:, 0].max()) / 2), float((xy[:, 1].min() + xy[:, 1].max()) / 2)
-        return self._area(x, y, loc.start_side_m, "configured area")
 
 
 class Appliance:
@@ -175,7 +140,7 @@ class Appliance:
         view = replace(CameraView(), mount_x_m=cam.lever_arm_x_m, mount_y_m=cam.lever_arm_y_m,
                        mount_yaw_rad=math.radians(cam.yaw_deg), max_depth_m=cam.max_depth_m)
         return FilterParams.for_odometry(odometry, camera=view,
-                                         particle_density_per_m2=self.cfg.localization.particle_density_per_m2)
+                                         particle_density_per_m2=self.cfg.startup.particle_density_per_m2)
 
     def _build_owner(self) -> FilterOwner:
         from seetree_appliance.localization.filter import ParticleFilter
@@ -201,7 +166,28 @@ class Appliance:
         queues = {name: t.queue for name, t in self.threads.items() if name != "camera"}
         required = ("camera",) + needed
         return FilterOwner(self.map, factory, odometry, self.hub, self.observations, queues, self.sensor_stats,
-                           StartPolicy(self.cfg, self.map, self._clock), required_sensors=required, clock=self._clock)
+                           self._supervision(odometry), required_sensors=required, clock=self._clock)
+
+    def _supervision(self, odometry: str) -> Supervision:
+        from seetree_appliance.runtime.checkpoint import Checkpointer
+        from seetree_appliance.runtime.gnss_health import GnssHealth, OdometrySelector
+        from seetree_appliance.runtime.startup import LostDetector
+
+        c = self.cfg
+        health = selector = None
+        if "gnss" in self.threads:
+            health = GnssHealth(self.map.frame, c.gnss_health)
+            if odometry == "gnss":  # fall back to the next source while GNSS is unhealthy
+                selector = OdometrySelector(health, c.gnss_health)
+                now = self._clock()
+                selector.set_available("wheel_imu", "wheel" in self.threads and "imu" in self.threads, now,
+                                       "needs wheel and IMU")
+                selector.set_available("wheel", "wheel" in self.threads, now, "needs wheel odometry")
+                selector.set_available("visual", c.perception.visual_odometry != "none" and "imu" in self.threads,
+                                       now, "needs [perception] visual_odometry and the IMU")
+        return Supervision(c.startup, LostDetector(c.startup, seed=c.simulation.seed),
+                           Checkpointer(self.map, c.checkpoint), health, selector,
+                           gnss_enabled="gnss" in self.threads, first_fix_wait_s=FIRST_FIX_WAIT_S)
 
     def _build_systemd(self) -> None:
         """READY=1 once every sensor has delivered, STATUS= per snapshot, and the watchdog."""
@@ -230,10 +216,10 @@ class Appliance:
 
     # -- running ---------------------------------------------------------------------------
     def start(self) -> "Appliance":
-        self._t0 = self._clock()
         if self.recorder is not None:
             self.recorder.start()
             self.recorder.attach(self.threads.values(), self.hub)
+        self._t0 = self._clock()  # the simulated drive's time zero: its devices start now
         if self.rig is not None:
             self.rig.start()
         for t in self.threads.values():

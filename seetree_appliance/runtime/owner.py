@@ -9,10 +9,14 @@ Each iteration it
 3. publishes one `ApplianceStatus` on the hub;
 4. stamps `heartbeat_s`, which the watchdog reads: a loop that stops iterating stops the pings.
 
-Before the first update it waits for the sensors it needs, then initialises the filter from
-the start policy (`start_area_for`, given by the assembly). Commands from other threads
-(reset, a new start area, another odometry source) go through `commands` and are applied
-here, between frames.
+Before the first update it waits for the first GNSS fix (up to `first_fix_wait_s` after the
+first frame, when GNSS is on), then starts the filter from the start policy
+(runtime/startup.py `choose_start`: a recent checkpoint, else the first fix's 100 m2, else the
+configured area or the whole map). After each update the lost detector may re-initialise the
+filter globally (a kidnapped vehicle), and a trusted converged pose is checkpointed. With
+GNSS odometry, `GnssHealth` watches every fix and `OdometrySelector` falls back to the next
+source while GNSS is unhealthy. Commands from other threads (reset, a new start area,
+another odometry source) go through `commands` and are applied here, between frames.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from seetree_appliance.localization.filter import ParticleFilter
-from seetree_appliance.localization.params import StartArea
+from seetree_appliance.localization.params import DEFAULT_MOTION_NOISE, StartArea
 from seetree_appliance.orchard.model import OrchardMap
 from seetree_appliance.runtime.live_odometry import USES_IMU, LiveOdometry
 from seetree_appliance.runtime.status import ApplianceStatus, SensorHealth, StatusHub
@@ -39,6 +43,19 @@ logger = logging.getLogger("seetree.runtime")
 
 FRESH_LIMIT_S = {"camera": 1.0, "gnss": 1.5, "imu": 0.5, "wheel": 0.5}
 PARTICLE_SAMPLE = 500  # particles in each published snapshot (for the display)
+
+
+@dataclass
+class Supervision:
+    """The start policy, lost detector, checkpoints and GNSS health the owner applies."""
+
+    startup: Any  # runtime.startup.StartupSettings
+    lost: Any = None  # runtime.startup.LostDetector
+    checkpointer: Any = None  # runtime.checkpoint.Checkpointer
+    gnss_health: Any = None  # runtime.gnss_health.GnssHealth
+    selector: Any = None  # runtime.gnss_health.OdometrySelector (odometry = gnss only)
+    gnss_enabled: bool = True
+    first_fix_wait_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -51,8 +68,7 @@ class FilterOwner:
     def __init__(self, orchard_map: OrchardMap, filter_factory: Callable[[str], ParticleFilter],
                  odometry_source: str, hub: StatusHub, observations: SampleQueue,
                  sensor_queues: dict[str, SampleQueue], sensor_stats: Callable[[], dict[str, dict]],
-                 start_area_for: Callable[["FilterOwner"], tuple[StartArea, str] | None],
-                 *, required_sensors: tuple[str, ...] = ("camera",), clock: Callable[[], float] = time.monotonic,
+                 supervision: Supervision, *, required_sensors: tuple[str, ...] = ("camera",), clock: Callable[[], float] = time.monotonic,
                  on_update: Callable[[ApplianceStatus, "FilterOwner"], None] | None = None) -> None:
         self.map = orchard_map
         self.filter_factory = filter_factory
@@ -61,14 +77,19 @@ class FilterOwner:
         self.observations = observations
         self.sensor_queues = sensor_queues
         self.sensor_stats = sensor_stats
-        self.start_area_for = start_area_for
+        self.supervision = supervision
+        self.configured_source = odometry_source
+        self.source_reason = "configured"
+        self._first_frame_s: float | None = None
+        self._last_wheel_s: float | None = None
+        self.restarts = 0
         self.required_sensors = required_sensors
         self.on_update = on_update
         self._clock = clock
         self.odometry = LiveOdometry()
         self.commands: queue.Queue[Command] = queue.Queue()
         self.pf: ParticleFilter | None = None
-        self.first_fix_xy: tuple[float, float] | None = None
+        self.first_fix = None  # the first GNSS fix with a position
         self.last_imu = None
         self.last_gnss = None
         self._last_frame_s: float | None = None
@@ -139,45 +160,100 @@ class FilterOwner:
         for s in self.sensor_queues.get("imu", SampleQueue(1)).drain():
             self.odometry.add_imu(s.receipt_s, s.heading_map_rad)
             self.last_imu = s
+        health = self.supervision.gnss_health
         for s in self.sensor_queues.get("wheel", SampleQueue(1)).drain():
             self.odometry.add_wheel(s.receipt_s, s.speed_mps, s.yaw_rate_rps)
+            if health is not None and self._last_wheel_s is not None:
+                health.on_motion(s.receipt_s, s.speed_mps * (s.receipt_s - self._last_wheel_s),
+                                 self.odometry.imu_heading_at(s.receipt_s))
+            self._last_wheel_s = s.receipt_s
         for s in self.sensor_queues.get("gnss", SampleQueue(1)).drain():
+            if health is not None:
+                health.on_fix(s)
             if s.lat_deg is None or s.lon_deg is None or s.fix_quality == 0:
                 continue
             x, y = self.map.frame.to_xy(s.lon_deg, s.lat_deg)
             self.odometry.add_gnss(s.receipt_s, float(x), float(y))
             self.last_gnss = s
-            if self.first_fix_xy is None:
-                self.first_fix_xy = (float(x), float(y))
+            if self.first_fix is None:
+                self.first_fix = s
 
-    def _initialize(self, area: StartArea, reason: str) -> None:
-        self.pf = self.filter_factory(self.odometry_source)
-        self.pf.initialize(area)
+    def _initialize(self, area: StartArea, reason: str, n_particles: int | None = None,
+                    is_global: bool = True, source: str | None = None) -> None:
+        self.pf = self.filter_factory(self.configured_source)
+        self.pf.initialize(area, n_particles)
         self.started_from = reason
+        if self.supervision.lost is not None:
+            self.supervision.lost.reset(global_start=is_global, start_source=source)
         logger.info("filter initialised from %s: %d particles in %.0f m2 at (%.1f, %.1f)", reason,
                     self.pf.n_particles, area.area_m2, area.centre_x_m, area.centre_y_m)
+
+    def _start(self, t: float) -> bool:
+        """Start the filter by the policy; False while it still waits for a first GNSS fix."""
+        from seetree_appliance.runtime.startup import choose_start
+
+        sup = self.supervision
+        if self._first_frame_s is None:
+            self._first_frame_s = t
+        if self.first_fix is None and sup.gnss_enabled and t - self._first_frame_s < sup.first_fix_wait_s:
+            return False
+        checkpoint = sup.checkpointer.read() if sup.checkpointer is not None else None
+        heading = self.odometry.imu_heading_at(t)
+        d = choose_start(checkpoint, self.first_fix, None, self.map, sup.startup, heading)
+        self._initialize(d.area, d.reason, d.n_particles, d.is_global, d.source)
+        self.started_from = d.source
+        return True
+
+    def _restart_globally(self, reason: str, t: float) -> None:
+        from seetree_appliance.runtime.startup import global_start
+
+        g = global_start(self.map, self.supervision.startup, None, self.odometry.imu_heading_at(t), reason=reason)
+        logger.warning("lost (%s): re-initialising over %s", reason, g.reason)
+        self.restarts += 1
+        self._initialize(g.area, g.reason, g.n_particles, True, g.source)
+        self.started_from = f"re-initialised: {reason}"
+
+    def _source_now(self, t: float) -> str:
+        sel = self.supervision.selector
+        if sel is None:
+            return self.configured_source
+        decision = sel.select(t)
+        if decision.source != self.odometry_source:
+            logger.warning("odometry source %s -> %s (%s)", self.odometry_source, decision.source, decision.reason)
+        self.source_reason = decision.reason
+        return decision.source
 
     def _on_frame(self, obs) -> None:
         t = obs.receipt_s
         self.odometry.add_vo(t, obs.vo_forward_m)
         if self.pf is None:
-            picked = self.start_area_for(self)
-            if picked is None:  # not enough to start from yet (e.g. waiting for the first GNSS fix)
+            if not self._start(t):  # waiting for the first GNSS fix
                 self._publish(obs)
                 return
-            self._initialize(*picked)
             self._last_frame_s = t
         pf = self.pf
+        self.odometry_source = self._source_now(t)
+        distance = 0.0
         if self._last_frame_s is not None and t > self._last_frame_s:
             inc = self.odometry.increment(self.odometry_source, self._last_frame_s, t)
             if inc is not None:
-                pf.predict(inc.distance_m, inc.dheading_rad, t - self._last_frame_s, noise_scale=inc.noise_scale)
+                distance = inc.distance_m
+                pf.predict(inc.distance_m, inc.dheading_rad, t - self._last_frame_s,
+                           noise=DEFAULT_MOTION_NOISE[self.odometry_source], noise_scale=inc.noise_scale)
             else:
-                # No odometry over this interval: widen the cloud as if 0.5 m/s unknown motion.
+                # No odometry over this interval: widen the cloud (unknown motion).
                 pf.predict(0.0, 0.0, t - self._last_frame_s, noise_scale=3.0)
         self._last_frame_s = t
         heading = self.odometry.imu_heading_at(t) if USES_IMU[self.odometry_source] else None
         pf.update(obs.xy_m, obs.width_m, obs.is_post, heading)
+        sup = self.supervision
+        if sup.lost is not None:
+            verdict = sup.lost.update(pf, obs.xy_m, obs.width_m, obs.is_post, distance)
+            if verdict.lost:
+                self._restart_globally(verdict.reason or verdict.trigger or "lost", t)
+        if sup.checkpointer is not None:
+            trusted = sup.lost.trusted if sup.lost is not None else True
+            sup.checkpointer.offer(self.pf.estimate(), self.odometry_source, trusted=trusted)
         self.frames += 1
         status = self._publish(obs)
         self.latency_ms.append((self._clock() - t) * 1e3)
