@@ -21,6 +21,8 @@ from typing import Any, Mapping
 
 from seetree_appliance import tomlschema
 from seetree_appliance.errors import ConfigError
+from seetree_appliance.outputs.nmea_server import NmeaSettings
+from seetree_appliance.outputs.status_http import HttpSettings
 from seetree_appliance.runtime.checkpoint import CheckpointSettings
 from seetree_appliance.runtime.gnss_health import GnssHealthSettings
 from seetree_appliance.runtime.logs import LoggingSettings
@@ -191,6 +193,8 @@ class AppConfig:
     startup: StartupSettings = field(default_factory=StartupSettings)
     checkpoint: CheckpointSettings = field(default_factory=CheckpointSettings)
     gnss_health: GnssHealthSettings = field(default_factory=GnssHealthSettings)
+    nmea_output: NmeaSettings = field(default_factory=NmeaSettings)
+    http_output: HttpSettings = field(default_factory=HttpSettings)
 
 
 SECTIONS: dict[str, type] = {
@@ -210,6 +214,8 @@ SECTIONS: dict[str, type] = {
     "startup": StartupSettings,
     "checkpoint": CheckpointSettings,
     "gnss_health": GnssHealthSettings,
+    "nmea_output": NmeaSettings,
+    "http_output": HttpSettings,
 }
 
 
@@ -255,6 +261,8 @@ def _check_across_keys(cfg: AppConfig, path: str) -> None:
     cfg.startup.validate(path)
     cfg.checkpoint.validate(path)
     cfg.gnss_health.validate(path)
+    cfg.nmea_output.check(path)
+    cfg.http_output.check(path)
     enabled = [name for name, src in (("camera", cfg.camera.source), ("gnss", cfg.gnss.source),
                                       ("imu", cfg.imu.source), ("wheel", cfg.wheel.source)) if src != "none"]
     cfg.watchdog.check_available(enabled, path)

@@ -63,6 +63,15 @@ class Appliance:
         self._t0: float | None = None
         self.hub.subscribe(self._on_status)
         self._build_systemd()
+        self.outputs: list[tuple[str, Any]] = []
+        if cfg.nmea_output.enabled:
+            from seetree_appliance.outputs.nmea_server import NmeaServer
+
+            self.outputs.append(("NMEA server", NmeaServer(self.hub, cfg.nmea_output)))
+        if cfg.http_output.enabled:
+            from seetree_appliance.outputs.status_http import StatusHttpServer
+
+            self.outputs.append(("HTTP status", StatusHttpServer(self.hub, cfg.http_output)))
         self.recorder = None
         if cfg.recording.enabled:
             from seetree_appliance.runtime.recorder import Recorder
@@ -219,6 +228,9 @@ class Appliance:
         if self.recorder is not None:
             self.recorder.start()
             self.recorder.attach(self.threads.values(), self.hub)
+        for name, server in self.outputs:
+            server.start()
+            logger.info("%s on %s:%d", name, *server.address)
         self._t0 = self._clock()  # the simulated drive's time zero: its devices start now
         if self.rig is not None:
             self.rig.start()
@@ -265,7 +277,8 @@ class Appliance:
         self._stopped = True
         self.notifier.stopping()
         problems = []
-        for name, stop in (("watchdog", self.watchdog.stop), ("filter loop", self.owner.stop), ("perception", self.perception.stop),
+        for name, stop in (("watchdog", self.watchdog.stop), *((n, o.stop) for n, o in self.outputs),
+                           ("filter loop", self.owner.stop), ("perception", self.perception.stop),
                            *((f"sensor {n}", t.stop) for n, t in self.threads.items()),
                            ("recorder", (lambda: self.recorder.close(timeout_s=3.0)) if self.recorder else (lambda: True)),
                            ("simulated devices", (self.rig.stop if self.rig is not None else (lambda: True)))):
