@@ -1,5 +1,5 @@
-"""`seetree sim`: the simulator's configuration, self-checks, rendered data sets and the render
-benchmark (argument parsing and printing only)."""
+"""`seetree sim`: the simulator's configuration, self-checks, rendered data sets, the render
+benchmark and visual-odometry drift on rendered frames (argument parsing and printing only)."""
 
 from __future__ import annotations
 
@@ -106,6 +106,78 @@ def _render_bench(args) -> int:
     return 0
 
 
+def _vo_drift(args) -> int:
+    import json
+    import math
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from seetree_appliance.errors import DataError
+    from seetree_appliance.odometry.visual_params import VisualOdometryParams
+    from seetree_appliance.odometry.vo_rendered import (
+        forward_axis_for_mount,
+        plot_vo_drift,
+        vo_drift_on_traversal,
+    )
+    if args.lighting == "mixed":
+        raise DataError("--lighting: vo-drift renders one lighting per run; use sun, shade or overcast")
+    if args.frames is not None and args.frames < 2:
+        raise DataError(f"--frames must be >= 2: VO needs a previous frame (got {args.frames})")
+    if args.distance_m is not None and not args.distance_m > 0:
+        raise DataError(f"--distance-m must be > 0 (got {args.distance_m})")
+    if not 0.0 < args.image_scale <= 1.0:
+        raise DataError(f"--image-scale must be in (0, 1] (got {args.image_scale})")
+    for flag, path in (("--json", args.json), ("--plot", args.plot)):
+        if path and not Path(path).resolve().parent.is_dir():
+            raise DataError(f"{flag} {path}: its directory does not exist")
+    detectors = ("orb", "sift") if args.detector == "both" else (args.detector,)
+    config, sim_config = _render_config(args), _config(args)
+    orchard_map = _load_map(args.map)
+    axis = forward_axis_for_mount(sim_config.camera)
+    params = {d: VisualOdometryParams(detector=d, image_scale=args.image_scale, forward_axis_in_camera=axis)
+              for d in detectors}
+    bars = []       # opened on the first frame, once the traversal is checked and its length known
+
+    def progress(done: int, total: int) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, desc="rendering + VO", unit="frame"))
+        bars[0].update(done - bars[0].n)
+    try:
+        result = vo_drift_on_traversal(orchard_map, detectors, config, sim_config, alley=args.alley,
+                                       direction=args.direction, seed=args.seed, max_frames=args.frames,
+                                       distance_m=args.distance_m, start_m=args.start_m, vo_params=params,
+                                       progress=progress)
+    finally:
+        for bar in bars:
+            bar.close()
+    first = next(iter(result.runs.values()))
+    print(f"# VO on a rendered row traversal of {args.map}: alley {result.alley}, direction {result.direction:+d}, "
+          f"seed {result.seed}, {args.lighting}, {first.frames} frames at {result.fps:g} fps from "
+          f"{result.start_m:.1f} m of {result.traversal_length_m:.1f} m, image_scale {args.image_scale:g}, "
+          f"render median {result.render_median_ms:.1f} ms/frame")
+    for run in result.runs.values():
+        print(run.summary_line())
+    if args.json:
+        record = {"map": args.map, "lighting": args.lighting, "image_scale": args.image_scale, **result.summary(),
+                  "frames": {name: {"t_s": run.t_s.round(4).tolist(), "true_step_m": run.true_step_m.round(6).tolist(),
+                                    "vo_step_m": [round(float(v), 6) if math.isfinite(v) else None for v in run.vo_step_m],
+                                    "status": list(run.status), "inliers": run.inliers.tolist(),
+                                    "elapsed_ms": run.elapsed_ms.round(2).tolist()}
+                             for name, run in result.runs.items()}}
+        try:
+            Path(args.json).write_text(json.dumps(record, indent=1))
+        except OSError as exc:
+            raise DataError(f"--json {args.json}: cannot write it ({exc.strerror})") from None
+        print(f"wrote {args.json}")
+    if args.plot:
+        plot_vo_drift(result, args.plot, title=f"VO on a rendered row traversal: {Path(args.map).name}, alley "
+                      f"{result.alley} {result.direction:+d}\n{args.lighting}, {first.frames} frames at {result.fps:g} fps, "
+                      f"image_scale {args.image_scale:g}, seed {result.seed}")
+        print(f"wrote {args.plot}")
+    return 0
+
+
 def _add_render_args(p, lighting_default: str) -> None:
     p.add_argument("--map", default=DEFAULT_MAP, help=f"orchard map (default {DEFAULT_MAP})")
     p.add_argument("--preset", default="848x480", help="D435 colour intrinsics: 848x480 (default) or 640x480")
@@ -147,6 +219,21 @@ def register(subparsers) -> None:
     p.add_argument("--frames", type=int, default=100)
     _add_render_args(p, "sun")
     p.set_defaults(func=_render_bench)
+    p = sub.add_parser("vo-drift", help="visual-odometry drift on a rendered row traversal (ORB and/or SIFT)",
+                       description="Render a row traversal at the camera frame rate, run visual odometry on it "
+                                   "and print its drift against the true distance, failures, inliers and ms/frame.")
+    p.add_argument("--detector", choices=("orb", "sift", "both"), default="orb")
+    p.add_argument("--alley", type=int, default=None, help="alley to drive (default: the middle interior one)")
+    p.add_argument("--direction", type=int, choices=(1, -1), default=1, help="+1 along the block, -1 against")
+    p.add_argument("--start-m", type=float, default=0.0, help="start this far along the traversal (m)")
+    span = p.add_mutually_exclusive_group()
+    span.add_argument("--frames", type=int, metavar="N", help="at most N frames (default: to the end of the row)")
+    span.add_argument("--distance-m", type=float, metavar="M", help="at most M metres of travel")
+    p.add_argument("--image-scale", type=float, default=0.5, help="VO resize factor (default 0.5, the original's)")
+    p.add_argument("--json", metavar="PATH", help="write the summary and the per-frame steps as JSON")
+    p.add_argument("--plot", metavar="PATH", help="write a PNG: cumulative VO vs true distance, running drift")
+    _add_render_args(p, "sun")
+    p.set_defaults(func=_vo_drift)
     sim.set_defaults(func=lambda args: (sim.print_help(), 2)[1])
 
 

@@ -32,8 +32,10 @@ Quirks of the original fixed here:
    frames); here the sub-pixel positions are used, and depth is read at the nearest pixel.
 6. Depth outside [min_depth_m, max_depth_m] is skipped as well as 0, and the depth unit
    comes from the intrinsics (`depth_scale_m_per_unit`) rather than a hard-coded /1000.
-   Keypoints within `depth_edge_px` of a depth step (a silhouette) or a hole are skipped
-   too: they are not fixed points of the scene.
+   Keypoints within `depth_edge_px` of a depth step (a silhouette: a jump between
+   neighbouring pixels) or a hole are skipped too: they are not fixed points of the scene.
+   The remaining depths are averaged over `depth_mean_px` (D435 noise on the 3-D points
+   shortens the PnP step: the yaw absorbs part of the translation).
 7. No plausibility check: a step above `max_step_m` is now reported as IMPLAUSIBLE_STEP.
 8. Intrinsics: hard-coded 848x480 values were applied to any frame size. Here frames must
    match the given `Intrinsics`, which are scaled with the images.
@@ -53,6 +55,8 @@ import numpy as np
 from seetree_appliance.odometry.visual_features import FeatureMatcher, Features
 from seetree_appliance.odometry.visual_params import VisualOdometryParams
 from seetree_appliance.perception.width.geometry import Intrinsics
+
+_NEIGHBOURS = np.ones((3, 3), np.uint8)  # the depth-step test compares each pixel with its 8 neighbours
 
 
 class VoStatus(str, Enum):  # not StrEnum: the package supports Python 3.10
@@ -156,15 +160,34 @@ class VisualOdometry:
         if self.params.depth_edge_px:
             invalid |= self._depth_edges(depth_m)
         depth_m[invalid] = 0.0
+        if self.params.depth_mean_px:
+            depth_m = self._local_mean(depth_m)
         return _Prepared(depth_m, self._matcher.detect(gray))
+
+    def _local_mean(self, depth_m: np.ndarray) -> np.ndarray:
+        """Each valid depth replaced by the mean of the valid depths in its window (holes,
+        silhouettes and out-of-range pixels, all 0 here, take no part and stay 0)."""
+        size = (self.params.depth_mean_px, self.params.depth_mean_px)
+        valid = (depth_m > 0.0).astype(np.float32)
+        total = cv2.boxFilter(depth_m, -1, size, normalize=False)
+        count = cv2.boxFilter(valid, -1, size, normalize=False)
+        return np.where(valid > 0.0, total / np.maximum(count, 1.0), 0.0).astype(np.float32)
 
     def _depth_edges(self, depth_m: np.ndarray) -> np.ndarray:
         """Pixels near a depth step (or a hole). A corner on a trunk's silhouette is where the
         trunk and the background meet in the image, not a point on either: it slides with the
-        parallax (in the tests it biased ORB's steps by about −1 mm in 40 mm)."""
-        kernel = np.ones((self.params.depth_edge_px, self.params.depth_edge_px), np.uint8)
-        spread_m = cv2.dilate(depth_m, kernel) - cv2.erode(depth_m, kernel)
-        return spread_m > self.params.depth_edge_fraction * depth_m
+        parallax (in the tests it biased ORB's steps by about −1 mm in 40 mm).
+
+        A step is a jump between neighbouring pixels (3×3 spread) above `depth_edge_fraction`
+        of z; every pixel within the `depth_edge_px` window of one is dropped. The spread is
+        taken over neighbours, not over the whole window: over 11 px, a smooth slanted surface
+        (the ground seen from 0.6 m, whose z grows by z²/(fy·h) per row) and D435 noise on far
+        surfaces both exceed 5 % of z, which dropped every depth beyond ~1 m of ground and
+        most of the far canopy on rendered row traversals."""
+        step_m = cv2.dilate(depth_m, _NEIGHBOURS) - cv2.erode(depth_m, _NEIGHBOURS)
+        steps = (step_m > self.params.depth_edge_fraction * depth_m).astype(np.uint8)
+        window = np.ones((self.params.depth_edge_px, self.params.depth_edge_px), np.uint8)
+        return cv2.dilate(steps, window) > 0
 
     def _relative_motion(self, previous: _Prepared, current: _Prepared) -> VisualStep:
         p = self.params

@@ -34,11 +34,13 @@ class FeatureMatcher:
     def __init__(self, params: VisualOdometryParams) -> None:
         self.params = params
         if params.detector == "sift":
-            self._detector = cv2.SIFT_create(nfeatures=params.sift_max_features)
+            self._detector = cv2.SIFT_create(nfeatures=params.sift_max_features,
+                                             contrastThreshold=params.sift_contrast_threshold)
             self._matcher = (cv2.FlannBasedMatcher({"algorithm": FLANN_INDEX_KDTREE, "trees": 4}, {"checks": 32})
                              if params.sift_matcher == "flann" else cv2.BFMatcher(cv2.NORM_L2))
         else:
-            self._detector = cv2.ORB_create(nfeatures=params.orb_max_features, nlevels=params.orb_levels)
+            self._detector = cv2.ORB_create(nfeatures=params.orb_max_features, nlevels=params.orb_levels,
+                                            fastThreshold=params.orb_fast_threshold)
             self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)  # binary descriptors
 
     def detect(self, gray: np.ndarray) -> Features:

@@ -48,17 +48,28 @@ class VisualOdometryParams:
     detector: str = "sift"  # "sift" (the paper's) or "orb" (faster, Hamming matching)
     image_scale: float = 0.5  # the original resized colour and depth by 0.5 before detection
     sift_max_features: int = 0  # 0: no cap (OpenCV default, as the original)
+    # SIFT's contrast threshold (OpenCV's default 0.04). At 0.04, rendered frames at half scale gave
+    # SIFT too few keypoints with depth on most frames; 0.01 keeps the fainter bark and leaf blobs.
+    sift_contrast_threshold: float = 0.01
     sift_matcher: str = "brute"  # "brute" (exact L2, the original's) or "flann" (KD-tree, approximate, faster)
     orb_max_features: int = 1500
     # One pyramid level: consecutive frames of a sideways camera differ by a few % in scale, and
     # matches across levels (keypoints quantised to 1.2^level px) biased the steps by −1.7 % in tests.
     orb_levels: int = 1
+    # FAST corner threshold (OpenCV's default is 20). On rendered row traversals at half scale, 20
+    # found corners almost only on the far horizon, where there is no depth; 5 finds them on bark,
+    # leaves and grass (docs/visual-odometry.md, "Drift on a rendered row traversal").
+    orb_fast_threshold: int = 5
     ratio_test: float = 0.75  # Lowe's ratio, as the original
     depth_median_px: int = 5  # median filter on the previous depth (original: 5x5); 0 disables
     min_depth_m: float = 0.2  # D435 minimum range; nearer readings are noise
     max_depth_m: float = 6.0  # depth error grows with z²: far points add noise, not information
     depth_edge_px: int = 11  # skip keypoints this close to a depth step or hole; 0 disables
-    depth_edge_fraction: float = 0.05  # a depth step: spread in the window above this share of z
+    depth_edge_fraction: float = 0.05  # a depth step: a jump between neighbouring pixels above this share of z
+    # Mean of the valid depths in this window (after the edge mask), 0 disables. D435 noise grows
+    # with z²; noisy depths of the 3-D points shrink the PnP translation (the yaw absorbs it).
+    # At most depth_edge_px, so that the window of a valid pixel never reaches across a step.
+    depth_mean_px: int = 11
     min_matches: int = 12
     min_valid_depths: int = 8
     min_inliers: int = 10  # the original accepted any non-empty inlier set
@@ -76,17 +87,25 @@ class VisualOdometryParams:
         self._check_choice("sift_matcher", SIFT_MATCHERS)
         self._check_real("image_scale", 0.0, 1.0, low_open=True)
         self._check_real("ratio_test", 0.0, 1.0, low_open=True)
+        self._check_real("sift_contrast_threshold", 0.0, 1.0, low_open=True)
         self._check_real("min_depth_m", 0.0, math.inf)
         self._check_real("max_depth_m", self.min_depth_m, math.inf, low_open=True)
         self._check_real("depth_edge_fraction", 0.0, math.inf, low_open=True)
         self._check_real("pnp_reprojection_error_px", 0.0, math.inf, low_open=True)
         self._check_real("pnp_confidence", 0.0, 1.0, low_open=True)
         self._check_real("max_step_m", 0.0, math.inf, low_open=True)
-        for key, low in (("sift_max_features", 0), ("orb_max_features", 1), ("orb_levels", 1), ("min_matches", 4),
+        for key, low in (("sift_max_features", 0), ("orb_max_features", 1), ("orb_levels", 1),
+                         ("orb_fast_threshold", 1), ("min_matches", 4),
                          ("min_valid_depths", 4), ("min_inliers", 4), ("pnp_iterations", 1)):
             self._check_int(key, low)  # solvePnPRansac needs at least 4 points
         if self.depth_edge_px != 0:
             self._check_int("depth_edge_px", 3)
+        if self.depth_mean_px != 0:
+            self._check_int("depth_mean_px", 3)
+            if self.depth_mean_px % 2 == 0 or self.depth_edge_px == 0 or self.depth_mean_px > self.depth_edge_px:
+                self._fail("depth_mean_px", "must be 0 (off) or an odd window no larger than depth_edge_px "
+                           f"({self.depth_edge_px}), so it never averages across a silhouette; set it to 0 with "
+                           f"depth_edge_px = 0 (got {self.depth_mean_px!r})")
         if self.depth_median_px not in (0, 3, 5):
             # cv2.medianBlur on uint16 supports only apertures 3 and 5.
             self._fail("depth_median_px", f"must be 0 (off), 3 or 5 (got {self.depth_median_px!r})")

@@ -157,13 +157,23 @@ def render_kernel(width: int, height: int, fx: float, fy: float, cx: float, cy: 
                 if dens < 0.62 - 0.22 * edge:
                     continue
                 # Denser clumps stand out of the wall towards the alley: the canopy has depth.
+                # The clump surface is a height field, (density - 0.5) * 0.8 m out of the wall.
+                # Two fixed-point steps move the hit to the ray point at that height, and the
+                # leaves are shaded from that point's own wall coordinates, so that colour and
+                # depth belong to one 3-D point and move together with the camera (texture
+                # painted on the wall plane behind a nearer depth made visual odometry 7-20 % short).
                 tc = row_t[i] - (dens - 0.5) * 0.8 * row_k[i]
+                sc = s
+                for _ in range(2):
+                    sc = rdx[j] * (ox + tc * dxh - rpx[j]) + rdy[j] * (oy + tc * dyh - rpy[j])
+                    dens = fbm2(tab, 3.0 * sc, 3.0 * (oz + tc * dz), rseed[j])
+                    tc = row_t[i] - (dens - 0.5) * 0.8 * row_k[i]
                 if tc < best_t:
                     best_t = tc
                     best_kind = CANOPY
                     best_k = j
                     leaf_n = dens
-                    leaf_s = s
+                    leaf_s = rdx[j] * (ox + tc * dxh - rpx[j]) + rdy[j] * (oy + tc * dyh - rpy[j])
                     break
             # --- shading ------------------------------------------------------------------
             hx = ox + best_t * dxh
