@@ -150,3 +150,33 @@ def test_eval_cli_refuses_rendered_observations_on_cached_data(capsys):
     rc = main(["eval", "--cached", "x", "--regimen", "y.csv", "--observations", "rendered"])
     assert rc != 0
     assert "--observations applies to simulated drives" in capsys.readouterr().err
+
+
+def test_real_visual_odometry_on_the_rendered_frames_replaces_the_visual_source(tmp_path):
+    # VO at the camera's real rate (10 fps, ~4 cm a frame): a short row keeps it to ~200 frames.
+    orchard_map = make_block_map(rows=3, trees_per_row=6, tree_spacing_m=1.2, post_every=5)
+    cfg = SimConfig.default()
+    world = World.from_map(orchard_map, cfg, np.random.default_rng(1))
+    sim = simulate_run(world, row_traversal(world, 1, 1, np.random.default_rng(2)), cfg, np.random.default_rng(3))
+    run = rundata_from_sim(sim, "short traversal at 10 fps")
+    path = tmp_path / "m.geojson"
+    save_map(orchard_map, path)
+    settings = PerceptionSettings(mode="rendered-masks", visual_odometry="orb")
+    rendered.BLOCK_FRAMES, saved = 50, rendered.BLOCK_FRAMES  # several blocks: each must pick up VO from the last
+    try:
+        (out,), stats = render_observations(world, [sim], [run], cfg, 0, settings, str(path), workers=1)
+    finally:
+        rendered.BLOCK_FRAMES = saved
+    vo = out.increments["visual"].distance_m[1:]
+    truth = np.diff(out.truth_distance_m)
+    assert out.increments["wheel"] is run.increments["wheel"]
+    # Failures are at the headlands of this short row, where little with depth is in view.
+    assert stats.vo_failed_frac is not None and stats.vo_failed_frac < 0.15
+    # The real VO's total is within 2 % of the distance driven (the drift target).
+    assert abs(vo.sum() - truth.sum()) < 0.02 * truth.sum(), (vo.sum(), truth.sum())
+    assert not np.allclose(vo, run.increments["visual"].distance_m[1:])  # not the simulator's VO model
+
+
+def test_visual_odometry_option_needs_rendered_frames(capsys):
+    rc = main(["eval", "--visual-odometry", "orb", "--starts", "1", "--trials", "1"])
+    assert rc != 0 and "--observations rendered" in capsys.readouterr().err

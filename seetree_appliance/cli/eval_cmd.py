@@ -36,6 +36,9 @@ def register(subparsers) -> None:
                    help="ONNX segmentation model for --observations rendered (default: %(default)s)")
     p.add_argument("--providers", default="cpu",
                    help="onnxruntime provider preference for --observations rendered (default: %(default)s)")
+    p.add_argument("--visual-odometry", default="simulated", choices=("simulated", "orb", "sift"),
+                   help="with rendered observations: the 'visual' source from the real visual odometry on the "
+                        "same frames (orb or sift) instead of the simulator's VO model (default: simulated)")
     p.add_argument("--render-cache", metavar="DIR",
                    help="keep each drive's rendered observations here and reuse them on the next run")
     p.add_argument("--cached", metavar="DIR", help="the original's cached filter data (one JSON per run)")
@@ -82,7 +85,12 @@ def _eval(args) -> int:
             from seetree_appliance.evaluation.rendered import PerceptionSettings
 
             providers = tuple(s.strip() for s in args.providers.split(",") if s.strip())
-            perception = PerceptionSettings(mode=args.observations, model_path=args.model, providers=providers)
+            perception = PerceptionSettings(mode=args.observations, model_path=args.model, providers=providers,
+                                            visual_odometry=None if args.visual_odometry == "simulated"
+                                            else args.visual_odometry)
+        elif args.visual_odometry != "simulated":
+            raise SeeTreeError("--visual-odometry orb/sift runs on rendered frames: add --observations rendered "
+                               "(or rendered-masks)")
         ev = setup.simulated(args.map, args.seed, args.starts, args.trials, args.turns, args.traversals,
                              odometry, scenarios, args.sim_config,
                              progress_factory=lambda n, desc: tqdm(total=n, desc=desc, leave=False,
@@ -98,7 +106,8 @@ def _eval(args) -> int:
     tables = report.markdown_tables(rows)
     print(f"\n{title}: {len(result.trials)} trials in {elapsed:.0f} s\n")
     print(tables)
-    extra = {"map": args.map, "seed": args.seed, "observations": args.observations, "title": title, "trials_run": len(result.trials), "run_time_s": round(elapsed, 1),
+    extra = {"map": args.map, "seed": args.seed, "observations": args.observations,
+             "visual_odometry": args.visual_odometry, "title": title, "trials_run": len(result.trials), "run_time_s": round(elapsed, 1),
              "workers": args.workers or os.cpu_count()}
     if args.json:
         report.write_json(rows, args.json, extra)

@@ -11,6 +11,10 @@ the simulator's.
 `--observations rendered-masks` runs the same path with the renderer's own instance masks
 in place of the model: it separates the model's errors from the pipeline's.
 
+With `visual_odometry` set, the same rendered frames also go through the real visual
+odometry (odometry/visual.py, ORB by default), and its forward steps replace the simulator's
+VO model in the `visual` odometry source (bridged by `visual_increments` where VO failed).
+
 Rendering and perception cost about 50-80 ms a frame on one core, and a full-row traversal
 has ~2,500 frames, so the frames are shared out over worker processes in blocks, and each
 drive's result can be cached on disk (`cache_dir`): the file name is a digest of everything
@@ -40,7 +44,7 @@ from seetree_appliance.sim.sensors import camera_poses
 OBSERVATION_MODES = ("simulated", "rendered", "rendered-masks")
 LIGHTING_CYCLE = ("sun", "shade", "overcast")  # drive i is lit by LIGHTING_CYCLE[i % 3]
 BLOCK_FRAMES = 100  # frames per work unit: small enough for a smooth progress bar
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -50,10 +54,13 @@ class PerceptionSettings:
     providers: tuple[str, ...] = ("cpu",)
     preset: str = "848x480"
     camera_height_m: float = 0.6
+    visual_odometry: str | None = None  # None (the simulator's VO model), "orb" or "sift"
 
     def __post_init__(self) -> None:
         if self.mode not in OBSERVATION_MODES[1:]:
             raise DataError(f"observations: unknown mode {self.mode!r}; choose one of {', '.join(OBSERVATION_MODES)}")
+        if self.visual_odometry not in (None, "orb", "sift"):
+            raise DataError(f"visual odometry: unknown detector {self.visual_odometry!r}; choose orb or sift")
 
 
 @dataclass(frozen=True)
@@ -71,6 +78,7 @@ class PerceptionStats:
     detections: int  # kept by the width pipeline, all frames
     ms_render_median: float
     ms_perception_median: float  # segmenter + width pipeline
+    vo_failed_frac: float | None = None  # frames where real VO gave no step (None: VO not run)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -129,13 +137,29 @@ class FramePerceiver:
                                                                         intra_op_threads=1))
         self.segmenter = segmenter
         self.pipeline = WidthPipeline(WidthPipelineParams(), segmenter=segmenter)
+        self.intrinsics = next(iter(self.renderers.values())).config.intrinsics
 
-    def frame(self, pose, lighting: str, frame_seed: int) -> tuple[FrameObservations, float, float]:
-        """(observations, render ms, perception ms) of one camera pose."""
+    def render(self, pose, lighting: str, frame_seed: int):
         from seetree_appliance.sim.render.renderer import CameraPose
 
+        return self.renderers[lighting].render(CameraPose(*pose), frame_seed=frame_seed)
+
+    def visual_odometry(self):
+        """A fresh VO tracker for the configured detector, its forward axis from the camera mount."""
+        from seetree_appliance.odometry.visual import VisualOdometry
+        from seetree_appliance.odometry.visual_params import VisualOdometryParams
+
+        m = math.radians(self.camera.mount_yaw_deg)
+        # Vehicle forward in camera axes (x right, y down, z optical): x_right = (sin m, -cos m)
+        # and z = (cos m, sin m) in the vehicle frame, so forward = (sin m, 0, cos m).
+        axis = (math.sin(m), 0.0, math.cos(m))
+        return VisualOdometry(self.intrinsics, VisualOdometryParams(detector=self.settings.visual_odometry,
+                                                                    forward_axis_in_camera=axis))
+
+    def frame(self, pose, lighting: str, frame_seed: int, vo=None) -> tuple[FrameObservations, float, float, float]:
+        """(observations, render ms, perception ms, VO forward step or NaN) of one camera pose."""
         t0 = self._clock()
-        rendered = self.renderers[lighting].render(CameraPose(*pose), frame_seed=frame_seed)
+        rendered = self.render(pose, lighting, frame_seed)
         rgb = rendered.bgr[..., ::-1]
         t1 = self._clock()
         detections = truth_detections(rendered) if self.segmenter is None else None
@@ -145,14 +169,19 @@ class FramePerceiver:
         xy = camera_to_vehicle([t.position_m[0] for t in trunks], [t.position_m[1] for t in trunks], self.camera)
         obs = FrameObservations(xy, np.array([t.width_m for t in trunks], float),
                                 np.array([t.class_code == 1 for t in trunks], bool))
-        return obs, (t1 - t0) * 1e3, (t2 - t1) * 1e3
+        step = vo.step(rgb, rendered.depth_mm).along_track_m if vo is not None else float("nan")
+        return obs, (t1 - t0) * 1e3, (t2 - t1) * 1e3, step
 
 
 # Worker state, inherited through fork (as evaluation.protocol does).
 _SHARED: dict = {}
 
 
-def _block(job: tuple[int, int, int]) -> tuple[int, int, list, list, list]:
+def _frame_seed(seed: int, run_index: int, k: int) -> int:
+    return (seed * 1_000_003 + run_index * 100_003 + k) & 0x7FFFFFFF
+
+
+def _block(job: tuple[int, int, int]) -> tuple[int, int, list, list, list, list]:
     run_index, k0, k1 = job
     perceiver = _SHARED.get("perceiver")
     if perceiver is None:
@@ -161,13 +190,20 @@ def _block(job: tuple[int, int, int]) -> tuple[int, int, list, list, list]:
     poses = _SHARED["poses"][run_index]
     lighting = LIGHTING_CYCLE[run_index % len(LIGHTING_CYCLE)]
     seed = _SHARED["seed"]
-    out, ms_r, ms_p = [], [], []
+    vo = None
+    if perceiver.settings.visual_odometry:
+        vo = perceiver.visual_odometry()
+        if k0 > 0:  # the block's first step needs the frame before it (rendered again, identically)
+            before = perceiver.render(poses[k0 - 1], lighting, _frame_seed(seed, run_index, k0 - 1))
+            vo.step(before.bgr[..., ::-1], before.depth_mm)
+    out, ms_r, ms_p, steps = [], [], [], []
     for k in range(k0, k1):
-        obs, r, p = perceiver.frame(poses[k], lighting, (seed * 1_000_003 + run_index * 100_003 + k) & 0x7FFFFFFF)
+        obs, r, p, step = perceiver.frame(poses[k], lighting, _frame_seed(seed, run_index, k), vo)
         out.append(obs)
         ms_r.append(r)
         ms_p.append(p)
-    return run_index, k0, out, ms_r, ms_p
+        steps.append(step)
+    return run_index, k0, out, ms_r, ms_p, steps
 
 
 def _run_poses(sim: SimRun, cam: CameraConfig) -> np.ndarray:
@@ -191,7 +227,7 @@ def cache_key(map_digest: str, sim_config: SimConfig, seed: int, run: RunData, s
     payload = json.dumps({"v": CACHE_VERSION, "map": map_digest, "sim": config_toml_text(sim_config), "seed": seed,
                           "run": run.name, "frames": len(run), "t0": float(run.frame_t_s[0]),
                           "mode": settings.mode, "model": model_digest, "preset": settings.preset,
-                          "height": settings.camera_height_m}, sort_keys=True)
+                          "height": settings.camera_height_m, "vo": settings.visual_odometry}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:24]
 
 
@@ -208,11 +244,11 @@ def _pack(frames: list[FrameObservations]) -> dict[str, np.ndarray]:
 def _load_cached(path: Path, run: RunData) -> dict[str, np.ndarray] | None:
     try:
         with np.load(path) as z:
-            data = {k: z[k] for k in ("obs_start", "obs_xy_m", "obs_width_m", "obs_is_post")}
+            data = {k: z[k] for k in ("obs_start", "obs_xy_m", "obs_width_m", "obs_is_post", "vo_forward_m")}
             ms = z["ms"]
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
         return None  # missing, truncated or foreign: render again (and overwrite)
-    if len(data["obs_start"]) != len(run) + 1:
+    if len(data["obs_start"]) != len(run) + 1 or len(data["vo_forward_m"]) != len(run):
         return None
     data["ms"] = ms
     return data
@@ -273,7 +309,7 @@ def render_observations(world, sims: list[SimRun], runs: list[RunData], sim_conf
                        poses={i: _run_poses(sims[i], sim_config.camera) for i in todo})
         jobs = [(i, k0, min(k0 + BLOCK_FRAMES, len(runs[i]))) for i in todo
                 for k0 in range(0, len(runs[i]), BLOCK_FRAMES)]
-        per_run: dict[int, dict[int, tuple[list, list, list]]] = {i: {} for i in todo}
+        per_run: dict[int, dict[int, tuple[list, list, list, list]]] = {i: {} for i in todo}
         workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
         try:
             if workers == 1:
@@ -293,6 +329,7 @@ def render_observations(world, sims: list[SimRun], runs: list[RunData], sim_conf
             p = [x for b in blocks for x in b[2]]
             data = _pack(frames)
             data["ms"] = np.array([r, p], float)
+            data["vo_forward_m"] = np.array([x for b in blocks for x in b[3]], float)
             packed[i] = data
             ms_r += r
             ms_p += p
@@ -300,19 +337,29 @@ def render_observations(world, sims: list[SimRun], runs: list[RunData], sim_conf
                 path = cache / f"{cache_key(map_digest, sim_config, seed, runs[i], settings, model_digest)}.npz"
                 _save_cached(path, data)
     out = list(runs)
-    detections = 0
+    detections = vo_failed = 0
     for i, data in packed.items():
-        out[i] = replace(runs[i], obs_start=data["obs_start"], obs_xy_m=data["obs_xy_m"],
-                         obs_width_m=data["obs_width_m"], obs_is_post=data["obs_is_post"])
+        changes = dict(obs_start=data["obs_start"], obs_xy_m=data["obs_xy_m"], obs_width_m=data["obs_width_m"],
+                       obs_is_post=data["obs_is_post"])
+        if settings.visual_odometry:
+            from seetree_appliance.odometry.increments import visual_increments
+
+            imu = sims[i].imu
+            changes["increments"] = {**runs[i].increments,
+                                     "visual": visual_increments(runs[i].frame_t_s, data["vo_forward_m"], imu.t_s,
+                                                                 imu.yaw_rad)}
+            vo_failed += int(np.sum(~np.isfinite(data["vo_forward_m"][1:])))
+        out[i] = replace(runs[i], **changes)
         detections += int(data["obs_start"][-1])
     frames = sum(len(runs[i]) for i in packed)
     stats = PerceptionStats(frames, detections, float(np.median(ms_r)) if ms_r else float("nan"),
-                            float(np.median(ms_p)) if ms_p else float("nan"))
+                            float(np.median(ms_p)) if ms_p else float("nan"),
+                            vo_failed / max(frames - len(packed), 1) if settings.visual_odometry else None)
     return out, stats
 
 
 def _collect(res, per_run, progress) -> None:
-    run_index, k0, frames, ms_r, ms_p = res
-    per_run[run_index][k0] = (frames, ms_r, ms_p)
+    run_index, k0, frames, ms_r, ms_p, steps = res
+    per_run[run_index][k0] = (frames, ms_r, ms_p, steps)
     if progress:
         progress(len(frames))

@@ -66,7 +66,10 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
         title += (f", observations {perception.mode}"
                   + (f" ({perception.model_path})" if perception.mode == "rendered" else "")
                   + f": {stats.frames} frames, {stats.detections / max(stats.frames, 1):.2f} trunks/frame, "
-                    f"median {stats.ms_render_median:.0f} ms render + {stats.ms_perception_median:.0f} ms perception")
+                    f"median {stats.ms_render_median:.0f} ms render + {stats.ms_perception_median:.0f} ms perception"
+                  + (f"; visual source from real {perception.visual_odometry.upper()} VO "
+                     f"({100 * stats.vo_failed_frac:.1f} % of steps failed and bridged)"
+                     if stats.vo_failed_frac is not None else ""))
     return EvaluationSetup(orchard_map, runs, tasks, cfg, title)
 
 
