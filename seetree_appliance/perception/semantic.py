@@ -6,11 +6,12 @@ input resolution or a fraction of it (h = H / k). Input preprocessing is the sam
 YOLO: RGB, letterboxed with grey 114, scaled to 0..1, channels first.
 
 Steps:
-1. logits resampled (bilinear) onto the original frame, padding cut away;
-2. softmax over classes and a per-pixel arg-max;
+1. logits resampled (bilinear) onto the original frame, padding cut away, one plane per class;
+2. a per-pixel arg-max over the classes (the softmax keeps the order, so the logits suffice);
 3. per kept class, 8-connected components of its pixels; a component smaller than
    `min_area_px` (original pixels) is noise and dropped;
-4. score = mean class probability over the component; at or below `score_threshold` dropped;
+4. score = mean class probability (softmax over the component's own pixels) over the
+   component; at or below `score_threshold` dropped;
    box = the component's bounding box, mask = the component.
 """
 
@@ -24,17 +25,36 @@ from seetree_appliance.perception.letterbox import Letterbox
 from seetree_appliance.perception.settings import SegmenterConfig
 
 
-def class_probabilities(logits_out: np.ndarray, letterbox: Letterbox) -> np.ndarray:
-    """(H, W, C) softmax probabilities over the original frame."""
-    logits = np.ascontiguousarray(logits_out[0].astype(np.float32).transpose(1, 2, 0))  # (h, w, C)
-    on_frame = letterbox.map_to_image(logits).reshape(*letterbox.image_size_px, logits.shape[2])
-    on_frame -= on_frame.max(axis=2, keepdims=True)  # stable softmax
-    np.exp(on_frame, out=on_frame)
-    on_frame /= on_frame.sum(axis=2, keepdims=True)
-    return on_frame
+def class_logit_planes(logits_out: np.ndarray, letterbox: Letterbox) -> np.ndarray:
+    """(C, H, W) logits resampled (bilinear) onto the original frame, one contiguous plane per class.
+
+    Planes, not an (H, W, C) array: the per-pixel max/arg-max over C then runs as element-wise
+    operations across whole planes, where numpy's reductions over a last axis of 3 took about
+    35 ms a frame at 848x480 on the development machine.
+    """
+    logits = logits_out[0].astype(np.float32, copy=False)  # (C, h, w)
+    return np.stack([letterbox.map_to_image(np.ascontiguousarray(logits[c])) for c in range(logits.shape[0])])
 
 
-def class_components(labels: np.ndarray, probabilities: np.ndarray, class_id: int,
+def plane_argmax(planes: np.ndarray) -> np.ndarray:
+    """Per-pixel arg-max over the class planes (ties go to the lower class id)."""
+    best = planes[0].copy()
+    labels = np.zeros(best.shape, np.int32)
+    for c in range(1, planes.shape[0]):
+        better = planes[c] > best
+        labels[better] = c
+        np.maximum(best, planes[c], out=best)
+    return labels
+
+
+def mean_class_probability(planes_inside: np.ndarray, class_id: int) -> float:
+    """Mean softmax probability of `class_id` over some pixels; planes_inside is (C, n) logits."""
+    z = planes_inside - planes_inside.max(axis=0, keepdims=True)  # stable softmax over C
+    e = np.exp(z)
+    return float((e[class_id] / e.sum(axis=0)).mean())
+
+
+def class_components(labels: np.ndarray, planes: np.ndarray, class_id: int,
                      config: SegmenterConfig) -> list[tuple[float, np.ndarray, np.ndarray]]:
     """(score, box xyxy, full-frame bool mask) for each large, confident component of one class."""
     count, component_of, stats, _ = cv2.connectedComponentsWithStats(
@@ -46,7 +66,8 @@ def class_components(labels: np.ndarray, probabilities: np.ndarray, class_id: in
             continue
         window = (slice(top, top + height), slice(left, left + width))
         inside = component_of[window] == k
-        score = float(probabilities[window][..., class_id][inside].mean())
+        # Softmax only where it is needed: over the component's own pixels.
+        score = mean_class_probability(planes[:, window[0], window[1]][:, inside], class_id)
         if score <= config.score_threshold:
             continue
         mask = np.zeros(labels.shape, dtype=bool)
@@ -58,10 +79,10 @@ def class_components(labels: np.ndarray, probabilities: np.ndarray, class_id: in
 def decode_semantic(logits_out: np.ndarray, letterbox: Letterbox, roles: dict[int, str],
                     config: SegmenterConfig) -> list[Detection]:
     """The logits of one frame -> detections, best score first."""
-    probabilities = class_probabilities(logits_out, letterbox)
-    labels = probabilities.argmax(axis=2)
+    planes = class_logit_planes(logits_out, letterbox)
+    labels = plane_argmax(planes)
     detections = [make_detection(role, class_id, score, box, mask)
                   for class_id, role in roles.items() if role != "ignored"
-                  for score, box, mask in class_components(labels, probabilities, class_id, config)]
+                  for score, box, mask in class_components(labels, planes, class_id, config)]
     detections.sort(key=lambda d: -d.score)
     return detections[:config.max_detections]
