@@ -38,6 +38,15 @@ FIRST_FIX_WAIT_S = 5.0  # after the first frame, how long to wait for a GNSS fix
 SUCCESS_RADIUS_M = 0.5
 
 
+def resident_mb() -> float:
+    """This process's resident memory (MiB), from /proc (0 where there is none)."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
 class Appliance:
     def __init__(self, cfg: AppConfig, source: str = "<config>", *, clock: Callable[[], float] = time.monotonic,
                  emit: Callable[[str], None] | None = None, print_interval_s: float = 1.0) -> None:
@@ -59,6 +68,7 @@ class Appliance:
         self.perception = self._build_perception()
         self.owner = self._build_owner()
         self.track: list[tuple[float, float, float, bool, float | None]] = []  # (t, x, y, converged, error)
+        self.rss_mb: list[tuple[float, float]] = []  # (t since start, resident MiB), once a second
         self._last_print_s = -1e9
         self._t0: float | None = None
         self.hub.subscribe(self._on_status)
@@ -257,6 +267,9 @@ class Appliance:
         """Until request_stop(), `duration_s`, or (simulated) the end of the drive."""
         while not self._stop_event.wait(0.2):
             self._check_ready()
+            t = self._clock() - (self._t0 or self._clock())
+            if not self.rss_mb or t - self.rss_mb[-1][0] >= 1.0:
+                self.rss_mb.append((t, resident_mb()))
             if self._hang_after_s is not None and self._clock() - (self._t0 or 0.0) >= self._hang_after_s:
                 if not self.owner.hang.is_set():
                     logger.warning("fault injection: the filter loop hangs now")
@@ -325,7 +338,8 @@ class Appliance:
                                "particles": s.n_particles if s else 0,
                                "row": s.row if s and s.converged else "-", "tree": s.tree_id if s and s.converged else "-",
                                "odometry": self.owner.odometry_source,
-                               "perception_ms": self.perception.stats()["ms_median"]}
+                               "perception_ms": self.perception.stats()["ms_median"],
+                               "rss_mb": round(resident_mb(), 1)}
         for name, st in self.sensor_stats().items():
             out[f"{name}_hz"] = st["rate_hz"]
             out[f"{name}_err"] = st["errors"]
@@ -340,6 +354,10 @@ class Appliance:
                                "recording": self.recorder.stats() if self.recorder is not None else None,
                                "sensors": {n: {k: s[k] for k in ("samples", "rate_hz", "errors", "drops")}
                                            for n, s in self.sensor_stats().items()}}
+        out["queues"] = {n: len(t.queue) for n, t in self.threads.items()} | {"observations": len(self.observations)}
+        if self.rss_mb:
+            warm = [m for t, m in self.rss_mb if t >= 30.0] or [m for _, m in self.rss_mb]
+            out["rss_mb"] = {"after_30_s": round(warm[0], 1), "end": round(warm[-1], 1), "max": round(max(warm), 1)}
         conv = next((i for i, tr in enumerate(self.track) if tr[3]), None)
         if conv is not None and self._t0 is not None:
             t_conv = self.track[conv][0]
