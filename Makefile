@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test demo eval eval-untuned bench clean
+.PHONY: setup test demo eval eval-untuned bench clean model
 
 setup: $(STAMP)
 
@@ -18,8 +18,13 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# The whole appliance (seetree run) on simulated devices: ~3.5 minutes of driving in real time
+# (the end of a row, a headland turn, the next row), outputs on localhost (NMEA :10110,
+# status http://127.0.0.1:8080/api/status), recordings and logs under out/.
 demo: $(STAMP)
-	$(BIN)/seetree demo --map maps/demo_orchard.geojson
+	@mkdir -p out
+	$(BIN)/seetree run --config seetree_appliance/data/configs/laptop-sim.toml --print-interval 2 \
+	    --summary-json out/demo_summary.json
 
 # The paper's full protocol on the demo map (long: see docs/evaluation.md).
 eval: $(STAMP)
@@ -31,6 +36,15 @@ eval-untuned: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/seetree bench filter --particles 180000 --steps 200 --json out/bench_180k.json
+
+# The project's own trunk/post segmenter (models/MODEL_CARD.md, docs/perception.md). Installs the
+# `train` extra (torch, CPU) into .venv when torch is missing: torch is for training only and never
+# a runtime dependency; the appliance runs the exported ONNX file with onnxruntime. Renders the
+# training frames (seeds 100-104, demo map) under /tmp/seg_train, trains with fixed seeds and
+# writes models/trunks.onnx. About 40 min on a 2-core machine.
+model: $(STAMP)
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install --quiet -e '.[test,train]'
+	$(BIN)/python tools/train_segmenter.py --out models/trunks.onnx
 
 clean:
 	rm -rf $(VENV) build *.egg-info

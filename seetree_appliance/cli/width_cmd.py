@@ -40,7 +40,8 @@ def _width_analysis(args) -> int:
     total = len(range(0, len(images), args.every_nth))
     with tqdm(total=total, desc="width analysis", unit="image") as bar:
         results = analysis.analyse(dataset, lambda rgb, depth, src: pipeline.run(rgb, depth, source=src),
-                                   every_nth=args.every_nth, progress=bar.update)
+                                   every_nth=args.every_nth, progress=bar.update,
+                                   edge=pipeline.params.edge_filter)
     summary = analysis.summarize(results)
     summary.update(dataset=str(dataset), model=args.model, provider=segmenter.active_provider)
     json_path = Path(args.json)
@@ -57,5 +58,13 @@ def _width_analysis(args) -> int:
           f"recall {summary['recall']:.3f}, mean width error {summary['mean_width_error_mm']:.2f} mm, "
           f"mean x error {summary['mean_x_error_px']:.1f} px, {summary['ms_per_image_median']:.1f} ms/image median "
           f"on {segmenter.active_provider}")
+    if "recall_all_near" in summary:
+        print(f"counted trunks: {summary['counted_trunks_rule']}")
+        print(f"trees inside the frame: {summary['ground_truth_trunks_inside_frame']}, recall "
+              f"{summary['recall_inside_frame']:.3f}; all trees closer than 2 m: "
+              f"{summary['ground_truth_trunks_all_near']}, recall {summary['recall_all_near']:.3f}")
+        print(f"posts: {summary['ground_truth_posts']} counted, recall {summary['recall_posts']:.3f}, "
+              f"mean width error {summary['mean_width_error_mm_posts']:.2f} mm, "
+              f"mean x error {summary['mean_x_error_px_posts']:.1f} px")
     print(f"wrote {json_path} and {csv_path}")
     return 0
