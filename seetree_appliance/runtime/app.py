@@ -182,6 +182,9 @@ class Appliance:
             shared["view"] = pf.view_table  # the view table depends only on the map and the camera
             return pf
 
+        # Build the view table now (seconds on a big map), not inside the loop's first frame,
+        # where it would stall the heartbeat the watchdog reads.
+        factory(odometry)
         queues = {name: t.queue for name, t in self.threads.items() if name != "camera"}
         required = ("camera",) + needed
         return FilterOwner(self.map, factory, odometry, self.hub, self.observations, queues, self.sensor_stats,
