@@ -36,6 +36,7 @@ def _config(tmp_path: Path, segment_s: float = 60.0) -> Path:
 def test_ready_status_and_watchdog_then_no_pings_once_the_loop_hangs_then_sigterm(notify_socket, tmp_path):
     env = notify_socket.child_env(watchdog_usec=1_000_000)  # pings every 0.5 s
     env["SEETREE_FAULT_HANG_LOOP_AFTER_S"] = str(HANG_AFTER_S)
+    started = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "seetree_appliance.cli", "run", "--config",
                              str(_config(tmp_path)), "--quiet"], env=env, cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -46,10 +47,20 @@ def test_ready_status_and_watchdog_then_no_pings_once_the_loop_hangs_then_sigter
         gaps = notify_socket.intervals(pings)
         assert max(gaps) < 1.0, gaps  # inside WatchdogSec
         assert notify_socket.matching("STATUS")
-        # The loop hangs: the watchdog says why in STATUS= and stops pinging.
-        stopped = notify_socket.wait_for("STATUS", None, timeout_s=HANG_AFTER_S + 20, after=ready.t,
-                                         where=lambda m: "filter loop" in m.get("STATUS"))
-        notify_socket.assert_silent("WATCHDOG", "1", for_s=2.0, after=stopped.t)
+        # The loop hangs: the watchdog says why in STATUS= and stops pinging for good. (Only
+        # messages after the injected hang count, and a stall the loop recovers from is not the
+        # hang: a first-run numba compile can stall it briefly.)
+        after = started + HANG_AFTER_S
+        deadline = time.monotonic() + HANG_AFTER_S + 30
+        while True:
+            stopped = notify_socket.wait_for("STATUS", None, timeout_s=max(0.1, deadline - time.monotonic()),
+                                             after=after, where=lambda m: "filter loop" in m.get("STATUS"))
+            try:
+                notify_socket.assert_silent("WATCHDOG", "1", for_s=2.0, after=stopped.t)
+                break
+            except AssertionError:
+                assert time.monotonic() < deadline, "the pings never stopped after the injected hang"
+                after = stopped.t
         assert proc.poll() is None  # systemd would kill it now; the process itself lives on
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=5)

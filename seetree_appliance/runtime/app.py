@@ -25,7 +25,7 @@ import numpy as np
 
 from seetree_appliance.config import AppConfig, load_config
 from seetree_appliance.errors import ConfigError, SeeTreeError
-from seetree_appliance.localization.params import CameraView, FilterParams
+from seetree_appliance.localization.params import CameraView, FilterParams, StartArea
 from seetree_appliance.runtime.owner import FilterOwner, Supervision
 from seetree_appliance.runtime.perception_worker import CameraMount, PerceptionWorker
 from seetree_appliance.runtime.status import ApplianceStatus, StatusHub
@@ -182,9 +182,24 @@ class Appliance:
             shared["view"] = pf.view_table  # the view table depends only on the map and the camera
             return pf
 
-        # Build the view table now (seconds on a big map), not inside the loop's first frame,
-        # where it would stall the heartbeat the watchdog reads.
-        factory(odometry)
+        # Build the view table (seconds on a big map) and compile the filter's numba kernels (seconds
+        # on a fresh install, holding the GIL) now, before the watchdog starts, not in the loop's
+        # first frame, where they stalled every thread's heartbeat and the watchdog's pings.
+        warm = factory(odometry)
+        xy = self.map.xy_m
+        # A point well clear of every trunk (initialize keeps particles 0.8 m from them).
+        cx, cy = float(xy[:, 0].mean()), float(xy[:, 1].mean())
+        around = np.stack(np.meshgrid(np.linspace(-5, 5, 41), np.linspace(-5, 5, 41)), -1).reshape(-1, 2) + (cx, cy)
+        cx, cy = around[int(np.argmax(warm.grid.distance_m(around[:, 0], around[:, 1])))]
+        for side_m in (2.0, 0.2):  # a spread cloud, then a converged one (the convergence and core paths)
+            warm.initialize(StartArea(float(cx), float(cy), side_m, side_m), 2000)
+            if warm.n_particles == 0:
+                break
+            warm.predict(0.05, 0.001, 0.1)
+            warm.update(np.array([[0.0, -1.2]]), np.array([0.07]), np.array([False]), 0.0)
+            warm.resample()
+            warm.check_convergence()
+            warm.estimate()
         queues = {name: t.queue for name, t in self.threads.items() if name != "camera"}
         required = ("camera",) + needed
         return FilterOwner(self.map, factory, odometry, self.hub, self.observations, queues, self.sensor_stats,
