@@ -139,11 +139,14 @@ class ParticleFilter:
             return
         g = self.grid
         vt = self.view_table
+        # Writable C arrays always: numba compiles a separate kernel for read-only inputs (the
+        # perception worker freezes its arrays), which cost a second of GIL-holding compile mid-run.
+        req = ("C", "W")
         kernels.trunk_loglik(
             self.x, self.y, self.th, self.cos_th, self.sin_th,
-            np.ascontiguousarray(obs_xy_m[:, 0]), np.ascontiguousarray(obs_xy_m[:, 1]),
-            np.ascontiguousarray(obs_width_m, dtype=np.float64),
-            np.ascontiguousarray(obs_is_post, dtype=np.bool_),
+            np.require(obs_xy_m[:, 0], np.float64, req), np.require(obs_xy_m[:, 1], np.float64, req),
+            np.require(obs_width_m, np.float64, req),
+            np.require(obs_is_post, np.bool_, req),
             g.nearest, g.origin_x_m, g.origin_y_m, 1.0 / g.cell_m,
             self._map_x, self._map_y, self._map_w, self._map_is_post,
             1.0 / tp.range_sd_m ** 2, 1.0 / tp.bearing_sd_rad ** 2,
