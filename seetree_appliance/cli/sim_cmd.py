@@ -95,6 +95,8 @@ def _dataset(args) -> int:
 
 
 def _render_bench(args) -> int:
+    import numba
+
     from seetree_appliance.errors import DataError
     from seetree_appliance.sim.render.bench import bench_render
     if args.frames < 1:
@@ -102,7 +104,7 @@ def _render_bench(args) -> int:
     res = bench_render(_load_map(args.map), _render_config(args), args.frames, args.seed)
     print(f"render {res.width_px}x{res.height_px} {args.lighting}: median {res.median_ms:.1f} ms/frame "
           f"({1e3 / res.median_ms:.0f} frames/s), p90 {res.p90_ms:.1f} ms, median CPU {res.median_cpu_ms:.1f} ms, "
-          f"{res.frames} frames, single thread")
+          f"{res.frames} frames, {numba.get_num_threads()} render thread(s)")
     return 0
 
 
@@ -215,7 +217,7 @@ def register(subparsers) -> None:
     p.add_argument("--spacing-m", type=float, default=0.4, help="travel between consecutive frames (m)")
     _add_render_args(p, "mixed")
     p.set_defaults(func=_dataset)
-    p = sub.add_parser("render-bench", help="median ms per rendered RGB-D frame (single thread)")
+    p = sub.add_parser("render-bench", help="median ms per rendered RGB-D frame (NUMBA_NUM_THREADS sets the threads)")
     p.add_argument("--frames", type=int, default=100)
     _add_render_args(p, "sun")
     p.set_defaults(func=_render_bench)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from seetree_appliance.sim.render.noise import fbm2, gauss, hash01, value_noise
 
@@ -42,7 +42,7 @@ def _to_u8(c: float) -> np.uint8:
     return np.uint8(min(max(v, 0.0), 255.0))
 
 
-@njit(cache=True, fastmath=True, nogil=True)
+@njit(cache=True, fastmath=True, nogil=True, parallel=True)
 def render_kernel(width: int, height: int, fx: float, fy: float, cx: float, cy: float,
                   ox: float, oy: float, oz: float, yaw: float,
                   bx, by, lx, ly, rad, hgt, col, tseed, post, col_lo, col_hi, row_lo, row_hi, thin,
@@ -53,22 +53,23 @@ def render_kernel(width: int, height: int, fx: float, fy: float, cx: float, cy: 
     syaw = math.sin(yaw)
     n_cyl = bx.size
     n_row = rpx.size
-    cand = np.empty(max(n_cyl, 1), np.int64)
-    p0x = np.empty(max(n_cyl, 1))
-    p0y = np.empty(max(n_cyl, 1))
-    row_t = np.empty(max(n_row, 1))
-    row_s = np.empty(max(n_row, 1))
-    row_k = np.empty(max(n_row, 1))
-    row_bot = np.empty(max(n_row, 1))
-    row_order = np.empty(max(n_row, 1), np.int64)
     amb = light[L_AMBIENT]
     sun = light[L_SUN]
     sx, sy, sz = light[L_SX], light[L_SY], light[L_SZ]
     shadow_k = light[L_SHADOW]
     haze_d = light[L_HAZE_D]
     max_r, min_r, scene_r = depth_par[D_MAX], depth_par[D_MIN], depth_par[D_SCENE]
-    np.full(width, -1, np.int64)
-    for u in range(width):
+    # Columns in parallel (numba prange): each column's pixels depend only on that column, and
+    # each column has its own scratch lists, so the image is the same for any thread count.
+    for u in prange(width):
+        cand = np.empty(max(n_cyl, 1), np.int64)
+        p0x = np.empty(max(n_cyl, 1))
+        p0y = np.empty(max(n_cyl, 1))
+        row_t = np.empty(max(n_row, 1))
+        row_s = np.empty(max(n_row, 1))
+        row_k = np.empty(max(n_row, 1))
+        row_bot = np.empty(max(n_row, 1))
+        row_order = np.empty(max(n_row, 1), np.int64)
         a = (u - cx) / fx
         dxh = cyaw + a * syaw          # forward + a * right, right = (sin, -cos)
         dyh = syaw - a * cyaw
