@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# The whole appliance (seetree run) on simulated devices: ~3.5 minutes of driving in real time
+# The whole appliance (seetree run) on simulated devices: ~3¼ minutes of driving in real time
 # (the end of a row, a headland turn, the next row), outputs on localhost (NMEA :10110,
 # status http://127.0.0.1:8080/api/status), recordings and logs under out/.
 demo: $(STAMP)
