@@ -86,12 +86,9 @@ class PerceptionStats:
 
 def camera_to_vehicle(x_right_m: np.ndarray, z_m: np.ndarray, cam: CameraConfig) -> np.ndarray:
     """Camera-frame trunk positions (x right, z along the optical axis) -> vehicle frame."""
-    m = math.radians(cam.mount_yaw_deg)
-    ax, ay = math.cos(m), math.sin(m)  # optical axis in the vehicle frame
-    rx, ry = math.sin(m), -math.cos(m)  # image right in the vehicle frame
-    x_right_m, z_m = np.asarray(x_right_m, float), np.asarray(z_m, float)
-    return np.column_stack([cam.mount_x_m + z_m * ax + x_right_m * rx,
-                            cam.mount_y_m + z_m * ay + x_right_m * ry]).reshape(-1, 2)
+    from seetree_appliance.perception.width.geometry import camera_to_vehicle as transform
+
+    return transform(x_right_m, z_m, cam.mount_x_m, cam.mount_y_m, math.radians(cam.mount_yaw_deg))
 
 
 def truth_detections(frame) -> list:
@@ -148,11 +145,9 @@ class FramePerceiver:
         """A fresh VO tracker for the configured detector, its forward axis from the camera mount."""
         from seetree_appliance.odometry.visual import VisualOdometry
         from seetree_appliance.odometry.visual_params import VisualOdometryParams
+        from seetree_appliance.odometry.vo_rendered import forward_axis_for_mount
 
-        m = math.radians(self.camera.mount_yaw_deg)
-        # Vehicle forward in camera axes (x right, y down, z optical): x_right = (sin m, -cos m)
-        # and z = (cos m, sin m) in the vehicle frame, so forward = (sin m, 0, cos m).
-        axis = (math.sin(m), 0.0, math.cos(m))
+        axis = forward_axis_for_mount(self.camera)
         return VisualOdometry(self.intrinsics, VisualOdometryParams(detector=self.settings.visual_odometry,
                                                                     forward_axis_in_camera=axis))
 

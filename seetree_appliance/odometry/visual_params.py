@@ -33,6 +33,17 @@ SOURCE = "visual odometry parameters"
 SECTION = "odometry.visual"
 
 
+def forward_axis_for_yaw(mount_yaw_rad: float) -> tuple[float, float, float]:
+    """The vehicle's forward unit vector in OpenCV camera coordinates for a level camera whose
+    optical axis is yawed `mount_yaw_rad` from the vehicle's x axis.
+
+    Optical axis z = (cos psi, sin psi, 0) in the vehicle frame, image x = z turned -90 deg about
+    up = (sin psi, -cos psi, 0), image y = down; so forward (1, 0, 0) is (sin psi, 0, cos psi) in
+    the camera. psi = -90 deg (facing right) gives (-1, 0, 0), the default."""
+    x, z = math.sin(mount_yaw_rad), math.cos(mount_yaw_rad)
+    return ((0.0 if abs(x) < 1e-12 else x), 0.0, (0.0 if abs(z) < 1e-12 else z))
+
+
 def forward_axis_for_side(camera_side: str) -> tuple[float, float, float]:
     """The vehicle's forward unit vector in camera coordinates for a sideways camera."""
     if camera_side not in FORWARD_AXIS_IN_CAMERA:

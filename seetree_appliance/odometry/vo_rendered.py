@@ -27,6 +27,7 @@ import numpy as np
 from seetree_appliance.errors import DataError
 from seetree_appliance.odometry.increments import visual_increments
 from seetree_appliance.odometry.visual import VisualOdometry, VoStatus
+from seetree_appliance.odometry.visual_params import forward_axis_for_yaw
 from seetree_appliance.odometry.visual_params import DETECTORS, VisualOdometryParams
 from seetree_appliance.orchard.model import OrchardMap
 from seetree_appliance.sim.config import CameraConfig, SimConfig
@@ -42,16 +43,8 @@ RUNNING_DRIFT_FROM_M = 1.0      # the running drift is reported once this much h
 
 
 def forward_axis_for_mount(camera: CameraConfig) -> tuple[float, float, float]:
-    """The vehicle's forward unit vector in OpenCV camera coordinates for a camera whose optical
-    axis is yawed `mount_yaw_deg` from the vehicle's x axis (level, no roll).
-
-    Optical axis z = (cos ψ, sin ψ, 0) in the vehicle frame, image x = z turned −90° about up =
-    (sin ψ, −cos ψ, 0), image y = down; so forward (1, 0, 0) is (sin ψ, 0, cos ψ) in the camera.
-    ψ = −90° (facing right) gives (−1, 0, 0), `visual_params`' default."""
-    psi = math.radians(camera.mount_yaw_deg)
-    x, z = math.sin(psi), math.cos(psi)
-    x, z = (0.0 if abs(x) < 1e-12 else x), (0.0 if abs(z) < 1e-12 else z)
-    return (x, 0.0, z)
+    """The vehicle's forward unit vector in camera coordinates for the sim's [camera] mount."""
+    return forward_axis_for_yaw(math.radians(camera.mount_yaw_deg))
 
 
 @dataclass(frozen=True, eq=False)

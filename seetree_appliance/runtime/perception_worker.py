@@ -10,7 +10,6 @@ config) takes the pipeline's camera-frame positions into the vehicle frame.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -20,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from seetree_appliance.errors import SeeTreeError
+from seetree_appliance.odometry.visual_params import forward_axis_for_yaw
+from seetree_appliance.perception.width.geometry import camera_to_vehicle
 from seetree_appliance.sensors.thread import SampleQueue
 
 logger = logging.getLogger("seetree.perception")
@@ -32,16 +33,12 @@ class CameraMount:
     yaw_rad: float  # optical axis from vehicle x, counter-clockwise (-pi/2 = facing right)
 
     def to_vehicle(self, x_right_m: np.ndarray, z_m: np.ndarray) -> np.ndarray:
-        ax, ay = math.cos(self.yaw_rad), math.sin(self.yaw_rad)  # optical axis in the vehicle frame
-        rx, ry = math.sin(self.yaw_rad), -math.cos(self.yaw_rad)  # image right in the vehicle frame
-        x_right_m, z_m = np.asarray(x_right_m, float), np.asarray(z_m, float)
-        return np.column_stack([self.x_m + z_m * ax + x_right_m * rx,
-                                self.y_m + z_m * ay + x_right_m * ry]).reshape(-1, 2)
+        return camera_to_vehicle(x_right_m, z_m, self.x_m, self.y_m, self.yaw_rad)
 
     @property
     def forward_axis_in_camera(self) -> tuple[float, float, float]:
         """The vehicle's forward direction in camera axes (x right, y down, z optical), for VO."""
-        return (math.sin(self.yaw_rad), 0.0, math.cos(self.yaw_rad))
+        return forward_axis_for_yaw(self.yaw_rad)
 
 
 @dataclass(frozen=True)

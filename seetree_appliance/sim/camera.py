@@ -16,6 +16,7 @@ depth along the optical axis (m) and the true object index (-1 for false positiv
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,12 +67,10 @@ def _within_frame_pairs(frame: np.ndarray, n_frames: int) -> tuple[np.ndarray, n
 
 
 def _to_vehicle(z_m: np.ndarray, u_px: np.ndarray, intr: Intrinsics, cam: CameraConfig) -> np.ndarray:
+    from seetree_appliance.perception.width.geometry import camera_to_vehicle
+
     x_right = (u_px - intr.cx_px) * z_m / intr.fx_px
-    m = np.radians(cam.mount_yaw_deg)
-    ax, ay = np.cos(m), np.sin(m)             # optical axis in the vehicle frame
-    rx, ry = np.sin(m), -np.cos(m)            # image right in the vehicle frame
-    return np.column_stack([cam.mount_x_m + z_m * ax + x_right * rx,
-                            cam.mount_y_m + z_m * ay + x_right * ry])
+    return camera_to_vehicle(x_right, z_m, cam.mount_x_m, cam.mount_y_m, math.radians(cam.mount_yaw_deg))
 
 
 def width_error_m(u_px: np.ndarray, intr: Intrinsics, w: WidthErrorConfig) -> np.ndarray:

@@ -121,3 +121,14 @@ def axis_offset_radii_for_percentile(percentile: float) -> float:
 def camera_point_m(angle_rad: float, range_m: float) -> tuple[float, float]:
     """(x right, z forward) of a point at a horizontal angle and horizontal range."""
     return range_m * math.sin(angle_rad), range_m * math.cos(angle_rad)
+
+
+def camera_to_vehicle(x_right_m, z_m, mount_x_m: float, mount_y_m: float, mount_yaw_rad: float) -> np.ndarray:
+    """(n, 2) vehicle-frame positions (x forward, y left) of camera-frame points (x right, z along
+    the optical axis) for a level camera at (mount_x_m, mount_y_m) whose optical axis is yawed
+    `mount_yaw_rad` from the vehicle's x axis (-pi/2 = facing right)."""
+    ax, ay = math.cos(mount_yaw_rad), math.sin(mount_yaw_rad)  # optical axis in the vehicle frame
+    rx, ry = math.sin(mount_yaw_rad), -math.cos(mount_yaw_rad)  # image right in the vehicle frame
+    x_right_m, z_m = np.asarray(x_right_m, float), np.asarray(z_m, float)
+    return np.column_stack([mount_x_m + z_m * ax + x_right_m * rx,
+                            mount_y_m + z_m * ay + x_right_m * ry]).reshape(-1, 2)
