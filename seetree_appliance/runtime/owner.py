@@ -156,18 +156,22 @@ class FilterOwner:
                 self.odometry_source = str(cmd.value)
                 logger.info("odometry source now %s", self.odometry_source)
 
+    def _drain(self, name: str) -> list:
+        q = self.sensor_queues.get(name)
+        return q.drain() if q is not None else []
+
     def _drain_sensors(self) -> None:
-        for s in self.sensor_queues.get("imu", SampleQueue(1)).drain():
+        for s in self._drain("imu"):
             self.odometry.add_imu(s.receipt_s, s.heading_map_rad)
             self.last_imu = s
         health = self.supervision.gnss_health
-        for s in self.sensor_queues.get("wheel", SampleQueue(1)).drain():
+        for s in self._drain("wheel"):
             self.odometry.add_wheel(s.receipt_s, s.speed_mps, s.yaw_rate_rps)
             if health is not None and self._last_wheel_s is not None:
                 health.on_motion(s.receipt_s, s.speed_mps * (s.receipt_s - self._last_wheel_s),
                                  self.odometry.imu_heading_at(s.receipt_s))
             self._last_wheel_s = s.receipt_s
-        for s in self.sensor_queues.get("gnss", SampleQueue(1)).drain():
+        for s in self._drain("gnss"):
             if health is not None:
                 health.on_fix(s)
             if s.lat_deg is None or s.lon_deg is None or s.fix_quality == 0:
