@@ -23,6 +23,8 @@ import numpy as np
 import pytest
 
 from seetree_appliance.errors import ConfigError, DataError
+from seetree_appliance.localization.params import StartArea
+from seetree_appliance.runtime.events import FilterEvent, TrunkObservations
 from seetree_appliance.runtime.recorder import (
     Recorder,
     RecordingSettings,
@@ -86,15 +88,28 @@ def make_status(k: int) -> ApplianceStatus:
         return example_status(k + 1, state="localizing", converged=False, row=None, tree_id=None, x_m=None,
                               lat_deg=None, lon_deg=None, message="localizing: waiting for trunks",
                               particles_xyh=((1.0, 2.0, 0.5), (1.1, 2.2, math.pi / 3)))
-    return example_status(k + 1, x_m=105.2 + k / 3, y_m=48.7 - k / 7,
+    return example_status(k + 1, x_m=105.2 + k / 3, y_m=48.7 - k / 7, frame_number=100 + k,
                           sensors=(SensorHealth("camera", "running", 15.0, None, 0, k, True),
                                    SensorHealth("gnss", "reconnecting", 0.0, 3.5, 2, 0, False)))
 
 
+def make_trunks(k: int) -> TrunkObservations:
+    n = k % 3  # frames with none, one and two trunks
+    xy = np.column_stack([np.linspace(-0.5, 0.5, n) + k, np.full(n, -1.25)])
+    return TrunkObservations(100.0 + k / 15, 100 + k, xy, np.full(n, 0.071 + k / 1000), np.arange(n) == 1,
+                             math.nan if k % 2 else 0.0312, 21.5)
+
+
 def stream(n_frames: int = 12):
-    """Interleaved samples like the sensor threads deliver: per frame, 1 GNSS, 6 IMU, 3 wheel, 1 status."""
+    """Interleaved samples like the sensor threads deliver: per frame, 1 GNSS, 6 IMU, 3 wheel, 1 status,
+    the frame's trunk observations; a filter event at the first."""
     items = []
     for k in range(n_frames):
+        if k == 0:
+            items.append(FilterEvent.initialize(100.0, 100, "before_frame", StartArea(105.0, 48.0, 10.0, 10.0, 0.3),
+                                                seed=2**63 - 1, n_particles=None, reason="first GNSS fix",
+                                                source="gnss", is_global=False))
+        items.append(make_trunks(k))
         items.append(make_frame(k))
         items.append(make_gnss(k))
         items.extend(make_imu(6 * k + j) for j in range(6))
@@ -235,7 +250,8 @@ def test_round_trip_bit_exact_with_our_reader_and_the_mcap_library(tmp_path, com
     assert time.monotonic() - t0 < 1.0
     st = rec.stats()
     assert st["state"] == "stopped" and st["drops"] == 0 and st["errors"] == 0
-    assert st["messages"] == {"rgbd": 12, "gnss": 12, "imu": 72, "odometry": 36, "status": 12}
+    assert st["messages"] == {"rgbd": 12, "gnss": 12, "imu": 72, "odometry": 36, "status": 12, "trunks": 12,
+                              "filter": 1}
     segs = list_segments(tmp_path)
     assert len(segs) >= 2 and not any(s.partial for s in segs)  # 12 frames of 15 KB > 0.1 MiB: rotated
 
@@ -291,7 +307,7 @@ def test_reader_filters_kinds_and_reads_one_file(tmp_path):
     assert len(gnss) == 4 and all(same(a, b) for a, b in zip([x for x in items if isinstance(x, GnssFix)], gnss))
     with pytest.raises(DataError, match="unknown kind"):
         read_recording(seg.path, kinds=["lidar"])
-    assert set(KINDS) == {"rgbd", "gnss", "imu", "odometry", "status"}
+    assert set(KINDS) == {"rgbd", "gnss", "imu", "odometry", "status", "trunks", "filter"}
     assert read_recording(tmp_path).sessions() == [rec.session]
 
 

@@ -86,7 +86,8 @@ class Appliance:
         if cfg.recording.enabled:
             from seetree_appliance.runtime.recorder import Recorder
 
-            self.recorder = Recorder(cfg.recording.directory, cfg.recording)
+            self.recorder = Recorder(cfg.recording.directory, cfg.recording,
+                                     metadata=recording_metadata(cfg, source, self._assembled_s))
 
     @classmethod
     def from_config_file(cls, path: str, **kwargs) -> "Appliance":
@@ -154,17 +155,7 @@ class Appliance:
         return PerceptionWorker(self.threads["camera"].queue, self.observations, self.mount, segmenter,
                                 visual_odometry=vo, clock=self._clock)
 
-    def _filter_params(self, odometry: str) -> FilterParams:
-        cam = self.cfg.camera
-        view = replace(CameraView(), mount_x_m=cam.lever_arm_x_m, mount_y_m=cam.lever_arm_y_m,
-                       mount_yaw_rad=math.radians(cam.yaw_deg), max_depth_m=cam.max_depth_m)
-        return FilterParams.for_odometry(odometry, camera=view,
-                                         particle_density_per_m2=self.cfg.startup.particle_density_per_m2)
-
     def _build_owner(self) -> FilterOwner:
-        from seetree_appliance.localization.filter import ParticleFilter
-        from seetree_appliance.orchard.nearest import GridIndex
-
         odometry = self.cfg.localization.odometry
         needed = {"wheel": ("wheel",), "wheel_imu": ("wheel", "imu"), "gnss": ("gnss", "imu"),
                   "visual": ("imu",)}[odometry]
@@ -172,20 +163,11 @@ class Appliance:
         if missing:
             raise ConfigError(self.source, f"odometry = {odometry} needs {', '.join(missing)}, which is off",
                               section="localization", key="odometry")
-        grid = GridIndex.build(self.map.xy_m)
-        seed_rng = np.random.default_rng(self.cfg.simulation.seed if self.rig is not None else None)
-        shared: dict[str, Any] = {}
-
-        def factory(source: str) -> ParticleFilter:
-            pf = ParticleFilter(self.map, self._filter_params(source), np.random.default_rng(seed_rng.integers(2**63)),
-                                grid=grid, view_table=shared.get("view"))
-            shared["view"] = pf.view_table  # the view table depends only on the map and the camera
-            return pf
-
+        factory = filter_factory(self.map, self.cfg)
         # Build the view table (seconds on a big map) and compile the filter's numba kernels (seconds
         # on a fresh install, holding the GIL) now, before the watchdog starts, not in the loop's
         # first frame, where they stalled every thread's heartbeat and the watchdog's pings.
-        warm = factory(odometry)
+        warm = factory(odometry, 0)
         xy = self.map.xy_m
         # A point well clear of every trunk (initialize keeps particles 0.8 m from them).
         cx, cy = float(xy[:, 0].mean()), float(xy[:, 1].mean())
@@ -202,26 +184,20 @@ class Appliance:
             warm.estimate()
         queues = {name: t.queue for name, t in self.threads.items() if name != "camera"}
         required = ("camera",) + needed
+        # Simulated: the filter's seeds follow the simulation seed (repeatable demo runs); real
+        # devices: fresh entropy. Either way each filter's seed is recorded (FilterEvent).
+        seed = self.cfg.simulation.seed if self.rig is not None else None
         return FilterOwner(self.map, factory, odometry, self.hub, self.observations, queues, self.sensor_stats,
-                           self._supervision(odometry), required_sensors=required, clock=self._clock)
+                           self._supervision(odometry), required_sensors=required, clock=self._clock,
+                           filter_seed=seed)
 
     def _supervision(self, odometry: str) -> Supervision:
         from seetree_appliance.runtime.checkpoint import Checkpointer
-        from seetree_appliance.runtime.gnss_health import GnssHealth, OdometrySelector
         from seetree_appliance.runtime.startup import LostDetector
 
         c = self.cfg
-        health = selector = None
-        if "gnss" in self.threads:
-            health = GnssHealth(self.map.frame, c.gnss_health)
-            if odometry == "gnss":  # fall back to the next source while GNSS is unhealthy
-                selector = OdometrySelector(health, c.gnss_health)
-                now = self._clock()
-                selector.set_available("wheel_imu", "wheel" in self.threads and "imu" in self.threads, now,
-                                       "needs wheel and IMU")
-                selector.set_available("wheel", "wheel" in self.threads, now, "needs wheel odometry")
-                selector.set_available("visual", c.perception.visual_odometry != "none" and "imu" in self.threads,
-                                       now, "needs [perception] visual_odometry and the IMU")
+        self._assembled_s = self._clock()  # the selector's time zero (replay builds its own from it)
+        health, selector = gnss_supervision(self.map, c, tuple(self.threads), odometry, self._assembled_s)
         return Supervision(c.startup, LostDetector(c.startup, seed=c.simulation.seed),
                            Checkpointer(self.map, c.checkpoint), health, selector,
                            gnss_enabled="gnss" in self.threads, first_fix_wait_s=FIRST_FIX_WAIT_S)
@@ -255,7 +231,11 @@ class Appliance:
     def start(self) -> "Appliance":
         if self.recorder is not None:
             self.recorder.start()
-            self.recorder.attach(self.threads.values(), self.hub)
+            # The camera's frames come through the perception worker: the frames it processed
+            # (what replay needs), not the ones it skipped for a newer one.
+            self.recorder.attach([t for n, t in self.threads.items() if n != "camera"], self.hub)
+            self.perception.on_frame = self.recorder.record
+            self.owner.record = self.recorder.record
         for name, server in self.outputs:
             server.start()
             logger.info("%s on %s:%d", name, *server.address)
@@ -391,3 +371,70 @@ class Appliance:
                            within_radius_after_convergence=round(float(np.mean(errs <= SUCCESS_RADIUS_M)), 3),
                            final_error_m=round(float(errs[-1]), 3))
         return out
+
+
+# -- assembly shared with `seetree replay` ----------------------------------------------------------
+def filter_params_for(cfg: AppConfig, odometry: str) -> FilterParams:
+    cam = cfg.camera
+    view = replace(CameraView(), mount_x_m=cam.lever_arm_x_m, mount_y_m=cam.lever_arm_y_m,
+                   mount_yaw_rad=math.radians(cam.yaw_deg), max_depth_m=cam.max_depth_m)
+    return FilterParams.for_odometry(odometry, camera=view, particle_density_per_m2=cfg.startup.particle_density_per_m2)
+
+
+def filter_factory(orchard_map, cfg: AppConfig) -> Callable[[str, int], Any]:
+    """(odometry source, seed) -> a new ParticleFilter; the grid and view table are built once."""
+    from seetree_appliance.localization.filter import ParticleFilter
+    from seetree_appliance.orchard.nearest import GridIndex
+
+    grid = GridIndex.build(orchard_map.xy_m)
+    shared: dict[str, Any] = {}
+
+    def factory(source: str, seed: int) -> ParticleFilter:
+        pf = ParticleFilter(orchard_map, filter_params_for(cfg, source), np.random.default_rng(seed),
+                            grid=grid, view_table=shared.get("view"))
+        shared["view"] = pf.view_table  # the view table depends only on the map and the camera
+        return pf
+
+    return factory
+
+
+def gnss_supervision(orchard_map, cfg: AppConfig, sensors: tuple[str, ...], odometry: str, now_s: float):
+    """(GnssHealth or None, OdometrySelector or None) for the sensors that are on."""
+    from seetree_appliance.runtime.gnss_health import GnssHealth, OdometrySelector
+
+    if "gnss" not in sensors:
+        return None, None
+    health = GnssHealth(orchard_map.frame, cfg.gnss_health)
+    selector = None
+    if odometry == "gnss":  # fall back to the next source while GNSS is unhealthy
+        selector = OdometrySelector(health, cfg.gnss_health)
+        selector.set_available("wheel_imu", "wheel" in sensors and "imu" in sensors, now_s, "needs wheel and IMU")
+        selector.set_available("wheel", "wheel" in sensors, now_s, "needs wheel odometry")
+        selector.set_available("visual", cfg.perception.visual_odometry != "none" and "imu" in sensors,
+                               now_s, "needs [perception] visual_odometry and the IMU")
+    return health, selector
+
+
+def file_sha256(path: str) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return ""
+    return h.hexdigest()
+
+
+def recording_metadata(cfg: AppConfig, source: str, assembled_s: float) -> dict[str, str]:
+    """What `seetree replay` needs besides the samples: the config as run, and the map and model it used."""
+    try:
+        with open(source, encoding="utf-8") as fh:
+            config_text = fh.read()
+    except OSError:
+        config_text = ""
+    return {"config_path": source, "config_toml": config_text, "map_path": cfg.map.path,
+            "map_sha256": file_sha256(cfg.map.path), "model_path": cfg.perception.model,
+            "model_sha256": file_sha256(cfg.perception.model), "assembled_monotonic_s": repr(float(assembled_s))}

@@ -1,11 +1,13 @@
 """The filter owner loop: the one thread that touches the particle filter.
 
 Each iteration it
-1. moves every new GNSS, IMU and wheel sample from the sensor queues into `LiveOdometry`
-   (GNSS converted to the map frame), newest last;
-2. takes the perception worker's trunk observations in frame order, and per frame:
-   `predict` with the chosen odometry source's increment since the previous frame, then
-   `update` with the trunks (and the IMU heading for the sources that use it);
+1. moves every new GNSS, IMU and wheel sample from the sensor queues into a pending heap;
+2. takes the perception worker's trunk observations in frame order, and per frame: applies
+   the pending samples received up to the frame (to `LiveOdometry`, GNSS converted to the map
+   frame, and to `GnssHealth`), in receipt order; `predict` with the chosen odometry source's
+   increment since the previous frame, then `update` with the trunks (and the IMU heading for
+   the sources that use it). A step never sees a sample newer than its frame, so it does not
+   depend on when the loop got to it: `seetree replay` repeats it exactly;
 3. publishes one `ApplianceStatus` on the hub;
 4. stamps `heartbeat_s`, which the watchdog reads: a loop that stops iterating stops the pings.
 
@@ -17,10 +19,15 @@ filter globally (a kidnapped vehicle), and a trusted converged pose is checkpoin
 GNSS odometry, `GnssHealth` watches every fix and `OdometrySelector` falls back to the next
 source while GNSS is unhealthy. Commands from other threads (reset, a new start area,
 another odometry source) go through `commands` and are applied here, between frames.
+
+`record` (the recorder) receives every `TrunkObservations` the loop consumes and a
+`FilterEvent` for every (re)initialisation and reset, with the seed of the new filter's
+generator (drawn from `filter_seed`): with the sensor samples, what replay needs.
 """
 
 from __future__ import annotations
 
+import heapq
 import logging
 import math
 import queue
@@ -35,6 +42,7 @@ import numpy as np
 from seetree_appliance.localization.filter import ParticleFilter
 from seetree_appliance.localization.params import DEFAULT_MOTION_NOISE, StartArea
 from seetree_appliance.orchard.model import OrchardMap
+from seetree_appliance.runtime.events import FilterEvent
 from seetree_appliance.runtime.live_odometry import USES_IMU, LiveOdometry
 from seetree_appliance.runtime.status import ApplianceStatus, SensorHealth, StatusHub
 from seetree_appliance.sensors.thread import SampleQueue
@@ -42,6 +50,11 @@ from seetree_appliance.sensors.thread import SampleQueue
 logger = logging.getLogger("seetree.runtime")
 
 FRESH_LIMIT_S = {"camera": 1.0, "gnss": 1.5, "imu": 0.5, "wheel": 0.5}
+# Samples are applied in receipt order, each kind's in its queue order; ties in this kind order.
+SAMPLE_ORDER = {"imu": 0, "wheel": 1, "gnss": 2}
+# With no frame for a while, samples older than this are applied anyway (bounded memory); a
+# frame that arrives later than this after its samples is a stalled pipeline.
+PENDING_LIMIT_S = 2.0
 PARTICLE_SAMPLE = 500  # particles in each published snapshot (for the display)
 
 
@@ -65,11 +78,12 @@ class Command:
 
 
 class FilterOwner:
-    def __init__(self, orchard_map: OrchardMap, filter_factory: Callable[[str], ParticleFilter],
+    def __init__(self, orchard_map: OrchardMap, filter_factory: Callable[[str, int], ParticleFilter],
                  odometry_source: str, hub: StatusHub, observations: SampleQueue,
                  sensor_queues: dict[str, SampleQueue], sensor_stats: Callable[[], dict[str, dict]],
                  supervision: Supervision, *, required_sensors: tuple[str, ...] = ("camera",), clock: Callable[[], float] = time.monotonic,
-                 on_update: Callable[[ApplianceStatus, "FilterOwner"], None] | None = None) -> None:
+                 on_update: Callable[[ApplianceStatus, "FilterOwner"], None] | None = None,
+                 filter_seed: int | None = None, record: Callable[[Any], None] | None = None) -> None:
         self.map = orchard_map
         self.filter_factory = filter_factory
         self.odometry_source = odometry_source
@@ -85,6 +99,12 @@ class FilterOwner:
         self.restarts = 0
         self.required_sensors = required_sensors
         self.on_update = on_update
+        self.record = record  # the observations it consumes and the FilterEvents (the recorder)
+        # Every filter it makes draws its seed from here (recorded in the FilterEvent, for replay).
+        self._seed_rng = np.random.default_rng(filter_seed)
+        self._pending: list[tuple[float, int, int, str, Any]] = []  # heap of samples not yet applied
+        self._pending_n = 0
+        self._last_frame_number = -1
         self._clock = clock
         self.odometry = LiveOdometry()
         self.commands: queue.Queue[Command] = queue.Queue()
@@ -130,6 +150,7 @@ class FilterOwner:
                 self._drain_sensors()
                 obs = self.observations.get(timeout_s=0.05)
                 if obs is None:
+                    self._apply_samples_until(self._clock() - PENDING_LIMIT_S)
                     if self.pf is None:
                         self._publish(None)  # still waiting: the status says so
                     continue
@@ -149,42 +170,72 @@ class FilterOwner:
             if cmd.kind == "reset":
                 self.pf = None
                 self._last_frame_s = None
+                self._emit(FilterEvent(self._clock(), self._last_frame_number, "reset", "command", "command"))
                 logger.info("filter reset by command")
             elif cmd.kind == "start_area":
-                self._initialize(cmd.value, "a start area from the display")
+                self._initialize(cmd.value, "a start area from the display", phase="command")
             elif cmd.kind == "odometry":
-                self.odometry_source = str(cmd.value)
-                logger.info("odometry source now %s", self.odometry_source)
+                # The configured source: the next frames' increments, and the next filter's parameters.
+                self.set_configured_source(cmd.value)
+                self._emit(FilterEvent(self._clock(), self._last_frame_number, "odometry", "command", "command",
+                                       source=str(cmd.value)))
 
     def _drain(self, name: str) -> list:
         q = self.sensor_queues.get(name)
         return q.drain() if q is not None else []
 
     def _drain_sensors(self) -> None:
-        for s in self._drain("imu"):
-            self.odometry.add_imu(s.receipt_s, s.heading_map_rad)
-            self.last_imu = s
+        """Move the sensors' new samples into the pending heap (applied by `_apply_samples_until`)."""
+        for name in SAMPLE_ORDER:
+            for s in self._drain(name):
+                self.add_sample(name, s)
+
+    def add_sample(self, name: str, sample: Any) -> None:
+        self._pending_n += 1
+        heapq.heappush(self._pending, (float(sample.receipt_s), SAMPLE_ORDER[name], self._pending_n, name, sample))
+
+    def _apply_samples_until(self, t_s: float) -> None:
+        """Apply the pending samples received at or before `t_s`, in receipt order.
+
+        A frame's step sees exactly the samples received up to the frame (causal): the same
+        samples whenever the loop gets to it, so `seetree replay` reproduces it."""
         health = self.supervision.gnss_health
-        for s in self._drain("wheel"):
-            self.odometry.add_wheel(s.receipt_s, s.speed_mps, s.yaw_rate_rps)
-            if health is not None and self._last_wheel_s is not None:
-                health.on_motion(s.receipt_s, s.speed_mps * (s.receipt_s - self._last_wheel_s),
-                                 self.odometry.imu_heading_at(s.receipt_s))
-            self._last_wheel_s = s.receipt_s
-        for s in self._drain("gnss"):
-            if health is not None:
-                health.on_fix(s)
-            if s.lat_deg is None or s.lon_deg is None or s.fix_quality == 0:
-                continue
-            x, y = self.map.frame.to_xy(s.lon_deg, s.lat_deg)
-            self.odometry.add_gnss(s.receipt_s, float(x), float(y))
-            self.last_gnss = s
-            if self.first_fix is None:
-                self.first_fix = s
+        pending = self._pending
+        while pending and pending[0][0] <= t_s:
+            _, _, _, name, s = heapq.heappop(pending)
+            if name == "imu":
+                self.odometry.add_imu(s.receipt_s, s.heading_map_rad)
+                self.last_imu = s
+            elif name == "wheel":
+                self.odometry.add_wheel(s.receipt_s, s.speed_mps, s.yaw_rate_rps)
+                if health is not None and self._last_wheel_s is not None:
+                    health.on_motion(s.receipt_s, s.speed_mps * (s.receipt_s - self._last_wheel_s),
+                                     self.odometry.imu_heading_at(s.receipt_s))
+                self._last_wheel_s = s.receipt_s
+            else:
+                if health is not None:
+                    health.on_fix(s)
+                if s.lat_deg is None or s.lon_deg is None or s.fix_quality == 0:
+                    continue
+                x, y = self.map.frame.to_xy(s.lon_deg, s.lat_deg)
+                self.odometry.add_gnss(s.receipt_s, float(x), float(y))
+                self.last_gnss = s
+                if self.first_fix is None:
+                    self.first_fix = s
+
+    def _emit(self, item: Any) -> None:
+        if self.record is not None:
+            self.record(item)
 
     def _initialize(self, area: StartArea, reason: str, n_particles: int | None = None,
-                    is_global: bool = True, source: str | None = None) -> None:
-        self.pf = self.filter_factory(self.configured_source)
+                    is_global: bool = True, source: str | None = None, *, phase: str = "before_frame",
+                    seed: int | None = None, frame: Any = None) -> None:
+        if seed is None:
+            seed = int(self._seed_rng.integers(2**63))
+        t, number = (frame.receipt_s, frame.frame_number) if frame is not None else (self._clock(), self._last_frame_number)
+        self._emit(FilterEvent.initialize(t, number, phase, area, seed=seed, n_particles=n_particles, reason=reason,
+                                          source=source, is_global=is_global))
+        self.pf = self.filter_factory(self.configured_source, seed)
         self.pf.initialize(area, n_particles)
         self.started_from = reason
         if self.supervision.lost is not None:
@@ -192,10 +243,11 @@ class FilterOwner:
         logger.info("filter initialised from %s: %d particles in %.0f m2 at (%.1f, %.1f)", reason,
                     self.pf.n_particles, area.area_m2, area.centre_x_m, area.centre_y_m)
 
-    def _start(self, t: float) -> bool:
+    def _start(self, obs: Any) -> bool:
         """Start the filter by the policy; False while it still waits for a first GNSS fix."""
         from seetree_appliance.runtime.startup import choose_start
 
+        t = obs.receipt_s
         sup = self.supervision
         if self._first_frame_s is None:
             self._first_frame_s = t
@@ -204,17 +256,18 @@ class FilterOwner:
         checkpoint = sup.checkpointer.read() if sup.checkpointer is not None else None
         heading = self.odometry.imu_heading_at(t)
         d = choose_start(checkpoint, self.first_fix, None, self.map, sup.startup, heading)
-        self._initialize(d.area, d.reason, d.n_particles, d.is_global, d.source)
+        self._initialize(d.area, d.reason, d.n_particles, d.is_global, d.source, frame=obs)
         self.started_from = d.source
         return True
 
-    def _restart_globally(self, reason: str, t: float) -> None:
+    def _restart_globally(self, reason: str, obs: Any) -> None:
         from seetree_appliance.runtime.startup import global_start
 
-        g = global_start(self.map, self.supervision.startup, None, self.odometry.imu_heading_at(t), reason=reason)
+        g = global_start(self.map, self.supervision.startup, None, self.odometry.imu_heading_at(obs.receipt_s),
+                         reason=reason)
         logger.warning("lost (%s): re-initialising over %s", reason, g.reason)
         self.restarts += 1
-        self._initialize(g.area, g.reason, g.n_particles, True, g.source)
+        self._initialize(g.area, g.reason, g.n_particles, True, g.source, phase="after_frame", frame=obs)
         self.started_from = f"re-initialised: {reason}"
 
     def _source_now(self, t: float) -> str:
@@ -227,13 +280,21 @@ class FilterOwner:
         self.source_reason = decision.reason
         return decision.source
 
-    def _on_frame(self, obs) -> None:
+    def _on_frame(self, obs) -> ApplianceStatus:
+        """One frame's filter step (or a wait for the start); the observations are recorded after it."""
+        try:
+            return self._step(obs)
+        finally:
+            self._last_frame_number = obs.frame_number
+            self._emit(obs)
+
+    def _step(self, obs) -> ApplianceStatus:
         t = obs.receipt_s
+        self._apply_samples_until(t)
         self.odometry.add_vo(t, obs.vo_forward_m)
         if self.pf is None:
-            if not self._start(t):  # waiting for the first GNSS fix
-                self._publish(obs)
-                return
+            if not self._start(obs):  # waiting for the first GNSS fix
+                return self._publish(obs)
             self._last_frame_s = t
         pf = self.pf
         self.odometry_source = self._source_now(t)
@@ -250,11 +311,8 @@ class FilterOwner:
         self._last_frame_s = t
         heading = self.odometry.imu_heading_at(t) if USES_IMU[self.odometry_source] else None
         pf.update(obs.xy_m, obs.width_m, obs.is_post, heading)
+        self._after_update(pf, obs, distance)
         sup = self.supervision
-        if sup.lost is not None:
-            verdict = sup.lost.update(pf, obs.xy_m, obs.width_m, obs.is_post, distance)
-            if verdict.lost:
-                self._restart_globally(verdict.reason or verdict.trigger or "lost", t)
         if sup.checkpointer is not None:
             trusted = sup.lost.trusted if sup.lost is not None else True
             sup.checkpointer.offer(self.pf.estimate(), self.odometry_source, trusted=trusted)
@@ -265,6 +323,19 @@ class FilterOwner:
             del self.latency_ms[:2500]
         if self.on_update is not None:
             self.on_update(status, self)
+        return status
+
+    def _after_update(self, pf: ParticleFilter, obs: Any, distance_m: float) -> None:
+        """The lost detector: a kidnapped vehicle re-initialises globally (replay: the recorded events)."""
+        lost = self.supervision.lost
+        if lost is not None:
+            verdict = lost.update(pf, obs.xy_m, obs.width_m, obs.is_post, distance_m)
+            if verdict.lost:
+                self._restart_globally(verdict.reason or verdict.trigger or "lost", obs)
+
+    def set_configured_source(self, source: str) -> None:
+        self.configured_source = self.odometry_source = str(source)
+        logger.info("odometry source now %s", self.configured_source)
 
     # -- publishing ------------------------------------------------------------------------
     def _health(self) -> tuple[SensorHealth, ...]:
@@ -311,7 +382,8 @@ class FilterOwner:
             utc = _utc_from_fix(self.last_gnss)
         status = ApplianceStatus(seq=self._seq, monotonic_s=self._clock(), utc_s=utc, state=state,
                                  speed_mps=speed, odometry_source=self.odometry_source, sensors=health,
-                                 message=message, particles_xyh=particles, **fields)
+                                 message=message, particles_xyh=particles,
+                                 frame_number=obs.frame_number if obs is not None else None, **fields)
         self.hub.publish(status)
         return status
 

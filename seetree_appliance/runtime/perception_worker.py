@@ -3,7 +3,8 @@
 It takes the NEWEST frame from the camera thread's queue (older ones are dropped and
 counted: the filter wants fresh detections, not a backlog), runs the ONNX segmenter and the
 width pipeline, optionally visual odometry on the same frame, and hands a frozen
-`TrunkObservations` to the owner loop's queue. The camera mount (lever arm and yaw from the
+`TrunkObservations` to the owner loop's queue. `on_frame` sees every frame it processes (the
+recorder records those, so that `seetree replay` has the frames the filter saw). The camera mount (lever arm and yaw from the
 config) takes the pipeline's camera-frame positions into the vehicle frame.
 """
 
@@ -21,6 +22,7 @@ import numpy as np
 from seetree_appliance.errors import SeeTreeError
 from seetree_appliance.odometry.visual_params import forward_axis_for_yaw
 from seetree_appliance.perception.width.geometry import camera_to_vehicle
+from seetree_appliance.runtime.events import TrunkObservations
 from seetree_appliance.sensors.thread import SampleQueue
 
 logger = logging.getLogger("seetree.perception")
@@ -41,26 +43,17 @@ class CameraMount:
         return forward_axis_for_yaw(self.yaw_rad)
 
 
-@dataclass(frozen=True)
-class TrunkObservations:
-    receipt_s: float  # the frame's receipt stamp (the time the observations are of)
-    frame_number: int
-    xy_m: np.ndarray  # (n, 2) vehicle frame, read-only
-    width_m: np.ndarray  # (n,)
-    is_post: np.ndarray  # (n,) bool
-    vo_forward_m: float  # NaN without VO or where it failed
-    perception_ms: float
-
-
 class PerceptionWorker:
     def __init__(self, frames: SampleQueue, out: SampleQueue, mount: CameraMount, segmenter: Any,
-                 *, visual_odometry: str | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+                 *, visual_odometry: str | None = None, clock: Callable[[], float] = time.monotonic,
+                 on_frame: Callable[[Any], None] | None = None) -> None:
         self.frames = frames
         self.out = out
         self.mount = mount
         self.segmenter = segmenter
         self.visual_odometry = visual_odometry
         self._clock = clock
+        self.on_frame = on_frame  # every frame it processes, before processing (the recorder)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="perception", daemon=True)
         self._pipeline = None
@@ -99,6 +92,8 @@ class PerceptionWorker:
             if newer:
                 self.skipped += len(newer)
                 frame = newer[-1]
+            if self.on_frame is not None:
+                self.on_frame(frame)
             try:
                 self.out.put(self.process(frame))
             except SeeTreeError as exc:  # a bad frame: count it, say why once, go on

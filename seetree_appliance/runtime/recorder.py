@@ -59,6 +59,7 @@ from seetree_appliance.runtime.recording_reader import (
     to_msg,
     typestore,
 )
+from seetree_appliance.runtime.events import FilterEvent, TrunkObservations
 from seetree_appliance.runtime.status import ApplianceStatus
 from seetree_appliance.sensors.rosbag_replay import QUALITY_TO_NAVSAT_STATUS
 from seetree_appliance.sensors.samples import (
@@ -75,8 +76,8 @@ MIB = 1 << 20
 SETTINGS_SOURCE = "<RecordingSettings>"
 CAMERA_FRAME_ID = "camera_color_optical_frame"  # as sim/rosbag_writer.py names it
 KIND_OF = {RgbdFrame: "rgbd", GnssFix: "gnss", Orientation: "imu", WheelOdometry: "odometry",
-           ApplianceStatus: "status"}
-COUNTED_KINDS = ("rgbd", "gnss", "imu", "odometry", "status")
+           ApplianceStatus: "status", TrunkObservations: "trunks", FilterEvent: "filter"}
+COUNTED_KINDS = ("rgbd", "gnss", "imu", "odometry", "status", "trunks", "filter")
 RECOVERING_SUFFIX = ".recovering"
 
 
@@ -461,8 +462,11 @@ class Recorder:
     def __init__(self, directory: str | Path | None = None, settings: RecordingSettings | None = None, *,
                  clock_ns: Callable[[], int] = time.monotonic_ns, wall_ns: Callable[[], int] = time.time_ns,
                  opener: Callable[[Path], Any] = _open_file,
-                 free_bytes: Callable[[Path], int] = _free_bytes) -> None:
+                 free_bytes: Callable[[Path], int] = _free_bytes, metadata: dict[str, str] | None = None) -> None:
         self.settings = (settings or RecordingSettings()).check()
+        # written into every segment's metadata beside the recorder's own keys (the appliance: its
+        # config and the map and model it ran with, for `seetree replay`)
+        self.extra_metadata = {str(k): str(v) for k, v in (metadata or {}).items()}
         self.directory = Path(directory if directory is not None else self.settings.directory)
         self._clock_ns = clock_ns
         self._wall_ns = wall_ns
@@ -780,7 +784,7 @@ class Recorder:
         start = _utc_name(wall)
         seq = self._next_seq
         part = self.directory / segment_file_name(seq, start, partial=True)
-        meta = {"format": FORMAT, "session": self.session, "segment_seq": str(seq),
+        meta = {**self.extra_metadata, "format": FORMAT, "session": self.session, "segment_seq": str(seq),
                 "session_segment": str(self._session_segments), "start_utc": start,
                 "start_unix_ns": str(wall), "mono_anchor_ns": str(self._mono0), "wall_anchor_ns": str(self._wall0),
                 "host": socket.gethostname(), "software": f"seetree-appliance {__version__}",

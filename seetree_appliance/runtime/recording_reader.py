@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from seetree_appliance.errors import DataError
+from seetree_appliance.runtime.events import FilterEvent, TrunkObservations
 from seetree_appliance.runtime.status import ApplianceStatus, SensorHealth
 from seetree_appliance.sensors.samples import (
     GnssFix,
@@ -48,7 +49,7 @@ from seetree_appliance.sensors.samples import (
 )
 
 # -- the format ------------------------------------------------------------------------------------
-FORMAT = "seetree-recording/1"
+FORMAT = "seetree-recording/2"  # 2: frame_number in status; trunks and filter events
 METADATA_NAME = "seetree_recording"  # the Metadata record every segment starts with
 PROFILE = "ros2"
 SCHEMA_ENCODING = "ros2msg"
@@ -58,9 +59,10 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 SEGMENT_PREFIX = "seetree"
 SEGMENT_RE = re.compile(r"^seetree-(?P<seq>\d{6,})-(?P<start>\d{8}T\d{6}Z)\.mcap(?P<part>\.part)?$")
 
-KINDS = ("rgbd", "gnss", "imu", "odometry", "status")  # the stream names of sensors/rosbag_replay.py + status
+# the stream names of sensors/rosbag_replay.py, the estimates, and the filter loop's other inputs
+KINDS = ("rgbd", "gnss", "imu", "odometry", "status", "trunks", "filter")
 KIND_TYPES = {"rgbd": RgbdFrame, "gnss": GnssFix, "imu": Orientation, "odometry": WheelOdometry,
-              "status": ApplianceStatus}
+              "status": ApplianceStatus, "trunks": TrunkObservations, "filter": FilterEvent}
 
 # role (channel metadata "seetree_role") -> (default topic, message type). The lossless roles carry
 # every field of a sample; the view roles exist for Foxglove's Image, Map and 3D panels.
@@ -72,6 +74,8 @@ ROLES: dict[str, tuple[str, str]] = {
     "imu": ("/seetree/imu", "seetree_msgs/msg/Orientation"),
     "odometry": ("/seetree/wheel", "seetree_msgs/msg/WheelOdometry"),
     "status": ("/seetree/status", "seetree_msgs/msg/ApplianceStatus"),
+    "trunks": ("/seetree/trunks", "seetree_msgs/msg/TrunkObservations"),
+    "filter": ("/seetree/filter_events", "seetree_msgs/msg/FilterEvent"),
     # views (written when RecordingSettings.foxglove_views; the reader ignores them)
     "camera_info": ("/camera/color/camera_info", "sensor_msgs/msg/CameraInfo"),
     "gnss_fix": ("/gnss/fix", "sensor_msgs/msg/NavSatFix"),
@@ -81,7 +85,8 @@ VIEW_ROLES = ("camera_info", "gnss_fix", "estimate_fix")
 
 # Field specs: (field name, code). Codes: f float64, i int64, s string, b bool, a trailing "?" =
 # may be None (its bit in `none_mask` is set and the value is NaN / 0 / ""); q = tuple of 4 floats
-# (float64[4]); p = tuple of (x, y, h) tuples (float64[] flattened); h = tuple of SensorHealth.
+# (float64[4]); p = tuple of (x, y, h) tuples (float64[] flattened); h = tuple of SensorHealth;
+# v = float64 array (n,); x = float64 array (n, 2) (flattened); B = bool array (n,) (read-only arrays).
 # Bit k of none_mask belongs to the k-th field of the list. Changing a list changes the format.
 SPECS: dict[str, tuple[tuple[str, str], ...]] = {
     "seetree_msgs/msg/RgbdFrameInfo": (
@@ -104,13 +109,22 @@ SPECS: dict[str, tuple[tuple[str, str], ...]] = {
         ("y_m", "f?"), ("heading_rad", "f?"), ("sd_x_m", "f?"), ("sd_y_m", "f?"), ("sd_heading_rad", "f?"),
         ("lat_deg", "f?"), ("lon_deg", "f?"), ("heading_true_deg", "f?"), ("speed_mps", "f?"), ("row", "i?"),
         ("tree_id", "i?"), ("along_row_m", "f?"), ("odometry_source", "s"), ("n_particles", "i"),
-        ("sensors", "h"), ("message", "s"), ("particles_xyh", "p")),
+        ("sensors", "h"), ("message", "s"), ("particles_xyh", "p"), ("frame_number", "i?")),
+    "seetree_msgs/msg/TrunkObservations": (
+        ("receipt_s", "f"), ("frame_number", "i"), ("xy_m", "x"), ("width_m", "v"), ("is_post", "B"),
+        ("vo_forward_m", "f"), ("perception_ms", "f")),
+    "seetree_msgs/msg/FilterEvent": (
+        ("receipt_s", "f"), ("frame_number", "i"), ("kind", "s"), ("phase", "s"), ("reason", "s"), ("source", "s"),
+        ("seed", "i"), ("n_particles", "i"), ("is_global", "b"), ("centre_x_m", "f"), ("centre_y_m", "f"),
+        ("width_m", "f"), ("height_m", "f"), ("rotation_rad", "f"), ("heading_centre_rad", "f"),
+        ("heading_range_rad", "f"), ("both_directions", "b")),
 }
 SPEC_CLASSES = {"seetree_msgs/msg/RgbdFrameInfo": RgbdFrame, "seetree_msgs/msg/GnssFix": GnssFix,
                 "seetree_msgs/msg/Orientation": Orientation, "seetree_msgs/msg/WheelOdometry": WheelOdometry,
-                "seetree_msgs/msg/SensorHealth": SensorHealth, "seetree_msgs/msg/ApplianceStatus": ApplianceStatus}
+                "seetree_msgs/msg/SensorHealth": SensorHealth, "seetree_msgs/msg/ApplianceStatus": ApplianceStatus,
+                "seetree_msgs/msg/TrunkObservations": TrunkObservations, "seetree_msgs/msg/FilterEvent": FilterEvent}
 _ROS_TYPE = {"f": "float64", "i": "int64", "s": "string", "b": "bool", "q": "float64[4]", "p": "float64[]",
-             "h": "seetree_msgs/SensorHealth[]"}
+             "h": "seetree_msgs/SensorHealth[]", "v": "float64[]", "x": "float64[]", "B": "bool[]"}
 _EMPTY = {"f": math.nan, "i": 0, "s": ""}
 # the extra fields of RgbdFrameInfo: image sizes, so a frame can be checked against its images
 FRAME_INFO_EXTRA = ("uint32 width", "uint32 height")
@@ -176,6 +190,13 @@ def to_msg(typename: str, obj: Any, **extra):
                 raise DataError(f"{type(obj).__name__}.{name} must be (x, y, heading) triples")
         elif base == "h":
             v = [to_msg("seetree_msgs/msg/SensorHealth", s) for s in v]
+        elif base in ("v", "x"):
+            arr = np.asarray(v, dtype=np.float64)
+            if base == "x" and (arr.ndim != 2 or arr.shape[1] != 2) and arr.size:
+                raise DataError(f"{type(obj).__name__}.{name} must be (n, 2) (got {arr.shape})")
+            v = np.ascontiguousarray(arr).reshape(-1)
+        elif base == "B":
+            v = np.ascontiguousarray(np.asarray(v, dtype=bool)).reshape(-1)
         values[name] = v
     return cls(none_mask=mask, **values, **extra)
 
@@ -204,6 +225,9 @@ def from_msg(typename: str, msg: Any, **extra) -> Any:
             values[name] = tuple(tuple(flat[k:k + 3]) for k in range(0, len(flat), 3))
         elif base == "h":
             values[name] = tuple(from_msg("seetree_msgs/msg/SensorHealth", s) for s in v)
+        elif base in ("v", "x", "B"):
+            arr = np.array(v, dtype=bool if base == "B" else np.float64)
+            values[name] = frozen_array(arr.reshape(-1, 2) if base == "x" else arr)
     return SPEC_CLASSES[typename](**values, **extra)
 
 

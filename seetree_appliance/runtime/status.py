@@ -57,6 +57,7 @@ class ApplianceStatus:
     n_particles: int
     sensors: tuple[SensorHealth, ...] = ()
     message: str = ""  # a human-readable line: what the appliance is doing or what is wrong
+    frame_number: int | None = None  # the camera frame of the step behind it (None: no frame yet)
     particles_xyh: tuple[tuple[float, float, float], ...] = field(default=(), repr=False)  # downsampled
 
     @property

@@ -1,0 +1,60 @@
+"""`seetree replay RECORDING`: run the pipeline on a recording and compare with its logged estimates."""
+
+from __future__ import annotations
+
+import json
+import os
+
+
+def register(subparsers) -> None:
+    _register_replay(subparsers)
+
+
+def _register_replay(subparsers) -> None:
+    p = subparsers.add_parser(
+        "replay", help="run the pipeline on a recording and check that it reproduces the logged estimates",
+        description="Steps the filter loop through a recording made by `seetree run` (a directory of segments "
+                    "or one .mcap file), with the config, map and model it ran with (from the recording), "
+                    "re-running perception on the recorded frames. Prints, per recorder session, how far the "
+                    "replayed estimates are from the recorded ones; exit 0 when every session is reproduced, "
+                    "1 when not.")
+    p.add_argument("recording", help="a recording directory (e.g. /var/lib/seetree/recordings) or one segment file")
+    p.add_argument("--session", help="only this recorder session (default: each in turn)")
+    p.add_argument("--config", help="use this config instead of the one recorded")
+    p.add_argument("--map", help="use this map instead of the recorded config's (no checksum check)")
+    p.add_argument("--model", help="use this segmentation model instead of the recorded config's")
+    p.add_argument("--observations", choices=("auto", "recorded"), default="auto",
+                   help="auto: re-run perception on every recorded frame, the recorded observations elsewhere; "
+                        "recorded: the filter only, on the recorded observations")
+    p.add_argument("--no-check", action="store_true", help="do not check the map's and model's SHA-256")
+    p.add_argument("--json", help="write the report here")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    from tqdm import tqdm
+
+    from seetree_appliance.runtime.replay import replay_recording
+
+    with tqdm(desc="replaying", unit="frame") as bar:
+        reports = replay_recording(args.recording, session=args.session, config_path=args.config,
+                                   map_path=args.map, model_path=args.model, observations=args.observations,
+                                   check_files=not args.no_check, progress=bar.update)
+    for r in reports:
+        d = r.as_dict()
+        verdict = "reproduced" if r.reproduced else "NOT reproduced"
+        print(f"session {r.session}: {verdict}")
+        print(f"  frames replayed {r.frames}; perception re-run on {r.perception_rerun}, same detections on "
+              f"{r.perception_same} (largest difference {d['perception_max_diff_m']} m)")
+        print(f"  estimates compared {r.estimates_compared}: position difference max {d['position_diff_max_m']} m, "
+              f"p95 {d['position_diff_p95_m']} m; heading max {d['heading_diff_max_rad']} rad; "
+              f"{r.mismatches} differ{'; first: ' + r.first_mismatch if r.first_mismatch else ''}")
+        print(f"  filter events {r.events}; frames without a recorded estimate {r.frames_without_estimate}")
+    if args.json:
+        tmp = args.json + ".tmp"
+        with open(tmp, "w") as fh:
+            json.dump({"recording": args.recording, "sessions": [r.as_dict() for r in reports],
+                       "reproduced": all(r.reproduced for r in reports)}, fh, indent=2)
+        os.replace(tmp, args.json)
+    return 0 if all(r.reproduced for r in reports) else 1
+
