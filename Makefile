@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test demo eval eval-untuned bench clean model
+.PHONY: setup test demo soak eval eval-untuned bench clean model
 
 setup: $(STAMP)
 
@@ -25,6 +25,15 @@ demo: $(STAMP)
 	@mkdir -p out
 	$(BIN)/seetree run --config seetree_appliance/data/configs/laptop-sim.toml --print-interval 2 \
 	    --summary-json out/demo_summary.json
+
+# The 20-minute soak (docs/performance.md): the appliance on a ~23-minute simulated drive (five
+# whole rows with headland turns), then resident memory, queues and latency from its log.
+soak: $(STAMP)
+	@mkdir -p out/soak
+	rm -f out/soak/logs/seetree.log*
+	$(BIN)/seetree run --config seetree_appliance/data/configs/laptop-soak.toml --print-interval 30 \
+	    --summary-json out/soak/summary.json
+	$(BIN)/seetree soak-report out/soak/logs/seetree.log --plot out/soak/soak.png --json out/soak/report.json
 
 # The paper's full protocol on the demo map (long: see docs/evaluation.md).
 eval: $(STAMP)

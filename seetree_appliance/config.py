@@ -167,10 +167,12 @@ class SimulationConfig:
     """[simulation] The simulated drive behind every `source = "sim"` device (docs/simulator.md)."""
 
     seed: int = _key(0, lo=0, hi=2**31 - 1, doc="seed of the simulated world and drive")
-    drive: str = _key("demo", choices=("demo", "traversal"),
-                      doc="demo: the end of a row, a headland turn and the next row; traversal: one whole row")
+    drive: str = _key("demo", choices=("demo", "traversal", "serpentine"),
+                      doc="demo: the end of a row, a headland turn and the next row; traversal: one whole row; "
+                          "serpentine: whole rows one after another with headland turns (the soak)")
     row_lead_m: float = _key(40.0, unit="m", lo=1.0, hi=500.0, doc="demo drive: metres of row before the turn")
     next_row_m: float = _key(25.0, unit="m", lo=1.0, hi=500.0, doc="demo drive: metres into the next row")
+    serpentine_rows: int = _key(5, lo=2, hi=100, doc="serpentine drive: how many whole rows")
 
 
 @dataclass(frozen=True)

@@ -157,3 +157,16 @@ def test_imu_heading_in_map_applies_declination_convergence_and_offset():
     # pointing at magnetic north (yaw 90) with declination 15 E: true bearing 15 deg,
     # i.e. 75 deg CCW from true east; grid convergence -1.5 deg; mounting offset +2 deg.
     assert imu.heading_in_map_deg(90.0, grid_convergence_deg=-1.5) == pytest.approx(75.5)
+
+
+def test_every_shipped_config_loads_and_the_soak_differs_from_the_laptop_config_only_in_its_drive_and_paths():
+    from pathlib import Path
+
+    configs = Path(__file__).resolve().parents[1] / "seetree_appliance/data/configs"
+    loaded = {p.name: load_config(str(p)) for p in sorted(configs.glob("*.toml"))}
+    assert {"jetson.toml", "laptop-sim.toml", "laptop-soak.toml"} <= set(loaded)
+    sim, soak = loaded["laptop-sim.toml"], loaded["laptop-soak.toml"]
+    assert soak.simulation.drive == "serpentine" and soak.simulation.serpentine_rows >= 5
+    assert soak.localization == sim.localization and soak.perception == sim.perception
+    assert soak.camera == sim.camera and soak.recording.frame_stride == sim.recording.frame_stride
+    assert soak.recording.directory != sim.recording.directory and soak.http_output.port != sim.http_output.port

@@ -8,7 +8,7 @@ import pytest
 from seetree_appliance.orchard.frames import MapFrame
 from seetree_appliance.sim.blocks import block_map
 from seetree_appliance.sim.config import SimConfig
-from seetree_appliance.sim.trajectory import (HEADLAND, TURN, headland_turn, row_traversal,
+from seetree_appliance.sim.trajectory import (HEADLAND, TURN, headland_turn, row_traversal, serpentine_drive,
                                               standard_traversals, standard_turns)
 from seetree_appliance.sim.world import World
 
@@ -156,3 +156,25 @@ def test_randomness_must_be_injected(world):
         World.from_map(block_map(n_rows=2, trees_per_row=10), None, None)
     with pytest.raises(TypeError, match="Generator"):
         standard_turns(world, 3)
+
+
+def test_serpentine_drives_whole_rows_in_turn_continuously(world):
+    tr = serpentine_drive(world, np.random.default_rng(5), n_rows=4, first_alley=2)
+    assert np.all(np.diff(tr.t_s) == pytest.approx(1 / 50))
+    steps = np.hypot(np.diff(tr.x_m), np.diff(tr.y_m))
+    assert steps.max() < 0.02  # no jump where the pieces join (0.4 m/s at 50 Hz: 8 mm a step)
+    assert np.allclose(np.diff(tr.cumulative_distance_m), steps, atol=2e-3)
+    th = tr.heading_unwrapped_rad()
+    assert np.degrees(np.abs(np.diff(th))).max() < 1.0
+    # the alleys in order, each driven end to end, with the headland between
+    visits = [int(a) for k, a in enumerate(tr.alley) if a != HEADLAND and (k == 0 or tr.alley[k - 1] != a)]
+    assert visits == [2, 3, 4, 5]
+    for alley in (2, 3, 4, 5):
+        inside = np.flatnonzero(tr.alley == alley)
+        al = world.alleys[alley]
+        u, _ = world.to_block(np.column_stack([tr.x_m[inside], tr.y_m[inside]]))
+        assert u.max() - u.min() > 0.95 * (al.end_u_m - al.start_u_m)
+    with pytest.raises(ValueError, match="at least 2 rows"):
+        serpentine_drive(world, np.random.default_rng(5), n_rows=1)
+    with pytest.raises(ValueError, match="do not fit"):
+        serpentine_drive(world, np.random.default_rng(5), n_rows=40, first_alley=2)

@@ -1,4 +1,5 @@
-"""`seetree replay RECORDING`: run the pipeline on a recording and compare with its logged estimates."""
+"""`seetree replay RECORDING`: run the pipeline on a recording and compare with its logged estimates;
+`seetree soak-report LOG`: resource use of a long run from its stats lines."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import os
 
 def register(subparsers) -> None:
     _register_replay(subparsers)
+    register_soak(subparsers)
 
 
 def _register_replay(subparsers) -> None:
@@ -58,3 +60,29 @@ def _run(args) -> int:
         os.replace(tmp, args.json)
     return 0 if all(r.reproduced for r in reports) else 1
 
+
+def register_soak(subparsers) -> None:
+    p = subparsers.add_parser(
+        "soak-report", help="resident memory, queues and latency of a long run, from its log",
+        description="Reads the once-a-second stats lines `seetree run` writes to its log file (the newest run "
+                    "in the file) and prints how resident memory, the queues and the frame latency behaved; "
+                    "--plot draws them.")
+    p.add_argument("log", help="the appliance's log file, e.g. /var/log/seetree/seetree.log")
+    p.add_argument("--plot", help="write a PNG of memory, queues and latency over time")
+    p.add_argument("--json", help="write the summary here")
+    p.set_defaults(func=_soak)
+
+
+def _soak(args) -> int:
+    from seetree_appliance.runtime.soak import plot_soak, soak_report
+
+    report = soak_report(args.log)
+    summary = report.summary()
+    for key, value in summary.items():
+        print(f"  {key}: {value}")
+    if args.plot:
+        print(f"wrote {plot_soak(report, args.plot)}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(summary, fh, indent=2)
+    return 0

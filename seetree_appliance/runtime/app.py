@@ -114,7 +114,8 @@ class Appliance:
         sim = self.cfg.simulation
         return SimulatedRig.from_map(self.map, seed=sim.seed, sim_config=replace(base, camera=sim_cam),
                                      camera_preset=f"{cam.width_px}x{cam.height_px}@{cam.fps}", devices=devices,
-                                     drive=sim.drive, row_lead_m=sim.row_lead_m, next_row_m=sim.next_row_m)
+                                     drive=sim.drive, row_lead_m=sim.row_lead_m, next_row_m=sim.next_row_m,
+                                     serpentine_rows=sim.serpentine_rows)
 
     def _build_sensor_threads(self) -> dict[str, SensorThread]:
         c = self.cfg
@@ -341,6 +342,11 @@ class Appliance:
         for name, st in self.sensor_stats().items():
             out[f"{name}_hz"] = st["rate_hz"]
             out[f"{name}_err"] = st["errors"]
+            out[f"{name}_queue"] = len(self.threads[name].queue)
+        out["observations_queue"] = len(self.observations)
+        out["pending_samples"] = len(self.owner._pending)
+        latency = self.owner.latency_ms[-15:]  # about the last second's frames
+        out["latency_ms"] = round(max(latency), 1) if latency else "-"
         if self.recorder is not None:
             out.update({f"rec_{k}": v for k, v in self.recorder.brief_stats().items()})
         return out

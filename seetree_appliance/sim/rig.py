@@ -54,9 +54,10 @@ class SimulatedRig:
     def from_map(cls, orchard_map: OrchardMap, seed: int = 0, *, alley: int | None = None, direction: int = 1,
                  sim_config: SimConfig | None = None, camera_preset: str = "848x480@15",
                  devices: tuple[str, ...] = DEVICES, drive: str = "traversal",
-                 row_lead_m: float = 40.0, next_row_m: float = 25.0) -> "SimulatedRig":
-        """`drive`: "traversal" (one alley end to end) or "demo" (the last `row_lead_m` of an
-        alley, a headland turn, and `next_row_m` into the next alley: demo.demo_drive)."""
+                 row_lead_m: float = 40.0, next_row_m: float = 25.0, serpentine_rows: int = 5) -> "SimulatedRig":
+        """`drive`: "traversal" (one alley end to end), "demo" (the last `row_lead_m` of an
+        alley, a headland turn, and `next_row_m` into the next alley: demo.demo_drive) or
+        "serpentine" (`serpentine_rows` whole alleys with the turns between: trajectory.serpentine_drive)."""
         from seetree_appliance.sim.render.scene import Scene
         from seetree_appliance.sim.run import simulate_run
         from seetree_appliance.sim.trajectory import row_traversal
@@ -77,8 +78,12 @@ class SimulatedRig:
                 alleys = world.interior_alleys or tuple(range(world.n_alleys))
                 alley = alleys[len(alleys) // 2]
             traj = row_traversal(world, alley, direction, r_traj)
+        elif drive == "serpentine":
+            from seetree_appliance.sim.trajectory import serpentine_drive
+
+            traj = serpentine_drive(world, r_traj, serpentine_rows)
         else:
-            raise ValueError(f"unknown drive {drive!r}; use traversal or demo")
+            raise ValueError(f"unknown drive {drive!r}; use traversal, demo or serpentine")
         run = simulate_run(world, traj, sim_config, r_run)
         rig = cls(world, run, devices=tuple(devices))
         if "camera" in devices:

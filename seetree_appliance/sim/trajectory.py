@@ -9,6 +9,7 @@ direction of travel (no side slip). All randomness comes from the injected gener
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -267,3 +268,68 @@ def demo_drive(world: World, rng: np.random.Generator, row_lead_m: float = 40.0,
     lead_out = min(next_row_m, b.end_u_m - b.start_u_m + clear)
     end = int(rng.choice([-1, 1]))
     return headland_turn(world, alley, nxt, rng, lead_in_m=lead_in, lead_out_m=lead_out, end=end)
+
+
+def serpentine_drive(world: World, rng: np.random.Generator, n_rows: int = 5,
+                     first_alley: int | None = None) -> Trajectory:
+    """`n_rows` whole alleys driven one after the other, with a headland turn between each pair
+    (the way a sprayer covers a block): the long drive of the appliance's soak.
+
+    Built from headland turns whose lead-in is the whole alley; each piece is shifted onto the
+    end of the one before (a few cm: the pieces' lateral wander differs), so the path and its
+    headings are continuous; times and distances run on."""
+    if n_rows < 2:
+        raise ValueError(f"a serpentine needs at least 2 rows (got {n_rows})")
+    if world.n_alleys < 2:
+        raise ValueError("a serpentine needs a block with at least 2 alleys")
+    interior = list(world.interior_alleys) or list(range(world.n_alleys))
+    start = int(interior[0] if first_alley is None else first_alley)
+    step = 1 if start + n_rows - 1 < world.n_alleys else -1
+    alleys = [start + step * k for k in range(n_rows)]
+    if min(alleys) < 0 or max(alleys) >= world.n_alleys:
+        raise ValueError(f"{n_rows} rows from alley {start} do not fit in the block's {world.n_alleys} alleys")
+    pieces: list[Trajectory] = []
+    end, lead_out_m = 1, 2.0
+    for k, (a, b) in enumerate(zip(alleys[:-1], alleys[1:])):
+        al = world.alleys[a]
+        length = al.end_u_m - al.start_u_m
+        lead_in = length if k == 0 else length - lead_out_m
+        last = k == len(alleys) - 2
+        bl = world.alleys[b]
+        pieces.append(headland_turn(world, a, b, rng, lead_in_m=lead_in,
+                                    lead_out_m=(bl.end_u_m - bl.start_u_m) if last else lead_out_m, end=end))
+        end = -end
+    # Join the pieces: times and distances run on; each later piece is bent onto the end of the one
+    # before over its first BLEND_M metres (a cubic Hermite offset that matches position and direction
+    # at the joint and fades to nothing), so the path, its heading and yaw rate stay continuous.
+    blend_m = 3.0
+    t_parts, x_parts, y_parts, v_parts, d_parts = [], [], [], [], []
+    for i, p in enumerate(pieces):
+        x, y = p.x_m.copy(), p.y_m.copy()
+        t, d = p.t_s.copy(), p.cumulative_distance_m.copy()
+        if i:
+            x0, y0 = x_parts[-1][-1], y_parts[-1][-1]
+            h_end = math.atan2(y0 - y_parts[-1][-2], x0 - x_parts[-1][-2])
+            h_start = math.atan2(y[1] - y[0], x[1] - x[0])
+            w = np.clip(d / blend_m, 0.0, 1.0)
+            h00, h10 = 2 * w**3 - 3 * w**2 + 1, w**3 - 2 * w**2 + w
+            x = x + (x0 - x[0]) * h00 + (math.cos(h_end) - math.cos(h_start)) * blend_m * h10
+            y = y + (y0 - y[0]) * h00 + (math.sin(h_end) - math.sin(h_start)) * blend_m * h10
+            t, x, y, d = t[1:] - t[0] + t_parts[-1][-1], x[1:], y[1:], d[1:] + d_parts[-1][-1]
+            v = p.v_mps[1:]
+        else:
+            v = p.v_mps
+        t_parts.append(t)
+        x_parts.append(x)
+        y_parts.append(y)
+        v_parts.append(v)
+        d_parts.append(d)
+    t, x, y = np.concatenate(t_parts), np.concatenate(x_parts), np.concatenate(y_parts)
+    heading = np.unwrap(np.arctan2(np.gradient(y), np.gradient(x)))
+    arrays = dict(t_s=t, x_m=x, y_m=y, heading_rad=wrap_angle(heading), v_mps=np.concatenate(v_parts),
+                  yaw_rate_rps=np.gradient(heading, t), alley=world.alley_at(np.column_stack([x, y])),
+                  cumulative_distance_m=np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))]))
+    for arr in arrays.values():
+        arr.setflags(write=False)
+    return Trajectory(**arrays, kind=TURN, from_alley=alleys[0], to_alley=alleys[-1], direction=1,
+                      label=f"serpentine alleys {alleys[0]}..{alleys[-1]} ({n_rows} rows, {n_rows - 1} turns)")
