@@ -2,6 +2,7 @@
 detector: a kidnapped vehicle is noticed and found again by a global re-initialisation."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from seetree_appliance.localization.filter import ParticleFilter
 from seetree_appliance.localization.params import FilterParams, StartArea
 from seetree_appliance.runtime.checkpoint import CheckpointPose, CheckpointRead
 from seetree_appliance.runtime.startup import (LostDetector, StartupSettings, choose_start, frame_fit,
-                                               global_start, whole_map_area)
+                                               global_start, recovery_start, whole_map_area)
 from seetree_appliance.sensors.samples import GnssFix
 from seetree_appliance.sim.run import simulate_run
 from seetree_appliance.sim.trajectory import row_traversal
@@ -160,6 +161,7 @@ def _localize(m, frames, decision, settings, seed=2, odometry="wheel_imu"):
     pf.initialize(decision.area, decision.n_particles)
     det = LostDetector(settings)
     det.reset(global_start=decision.is_global, start_source=decision.source)
+    source = decision.source
     log = []
     for i, (run, k) in enumerate(frames):
         inc = run.increments[odometry]
@@ -173,9 +175,13 @@ def _localize(m, frames, decision, settings, seed=2, odometry="wheel_imu"):
         log.append((i, math.hypot(e.x_m - run.truth_xy_m[k, 0], e.y_m - run.truth_xy_m[k, 1]), e.converged,
                     e.row, v))
         if v.lost:
-            g = global_start(m, settings, reason=v.reason)
+            g = recovery_start(m, settings, v, (e.x_m, e.y_m), source, det.travel_since_start_m,
+                               run.imu_heading_rad[k])
             pf.initialize(g.area, g.n_particles)
-            det.reset(global_start=True)
+            source = g.source
+            det.reset(global_start=source == "global", start_source=source, recovery_origin_xy=(e.x_m, e.y_m))
+            v = replace(v, reason=f"{v.reason} -> {source}")
+            log[-1] = log[-1][:4] + (v,)
     return log
 
 
@@ -198,7 +204,14 @@ def test_a_kidnapped_vehicle_is_detected_and_found_again(orchard):
     i_lost, verdict = lost[0]
     print(f"kidnap at frame {ka}, detected at {i_lost} ({verdict.reason})")
     assert verdict.trigger == "surprise" and i_lost - ka < 150  # within 15 s
-    assert len(lost) == 1
+    # Escalation: first a restart about the (wrong) estimate, which cannot find the vehicle
+    # three alleys away; when that fails too, the whole map.
+    for i, v in lost:
+        print(f"  frame {i}: {v.trigger}: {v.reason[-40:]}")
+    assert lost[0][1].reason.endswith("-> recovery") and lost[-1][1].reason.endswith("-> global")
+    assert len(lost) <= 3
+    i_lost = lost[-1][0]
+    assert i_lost - ka < 600  # the global restart within 60 s of the kidnap
     after = [(i, err, row) for i, err, conv, row, _ in log if i > i_lost and conv]
     assert after, "re-converged"
     print(f"re-converged {(after[0][0] - i_lost) / 10:.1f} s after the re-initialisation")
@@ -264,3 +277,27 @@ def test_frame_fit_is_high_on_the_right_trunks_and_low_between_them(orchard):
     print(f"mean fit at the truth {good:.2f}, 0.5 m off {bad:.2f} over {len(fits[0.0])} frames")
     assert good > -1.0 and bad < -4.0
     assert frame_fit(pf, np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool), rng) is None
+
+
+def test_a_drifted_filter_is_found_again_about_its_estimate_not_over_the_whole_map(orchard):
+    """The demo's failure before local recovery: a converged filter 0.6 m off after a stretch
+    without trunks. The fit fails; the restart about the estimate finds the vehicle within a
+    few metres of travel, with no global restart."""
+    m, a, _ = orchard
+    ka = int(np.searchsorted(a.truth_distance_m, 16.0))
+    kj = int(np.searchsorted(a.truth_distance_m, 16.9))  # the truth jumps 0.9 m ahead, odometry does not
+    frames = [(a, k) for k in range(ka)] + [(a, k) for k in range(kj, len(a))]
+    settings = StartupSettings()
+    lon, lat = m.frame.to_lonlat(*a.gnss_xy_m[0])
+    start = choose_start(None, GnssFix(0.0, 0.0, float(lat), float(lon), None, 1, 12, 0.9, None, None),
+                         None, m, settings)
+    log = _localize(m, frames, start, settings)
+    lost = [(i, v) for i, _, _, _, v in log if v.lost]
+    assert lost and all(v.reason.endswith("-> recovery") for _, v in lost), [v.reason[-30:] for _, v in lost]
+    i_lost = lost[-1][0]
+    after = [(i, err) for i, err, conv, _, _ in log if i > i_lost and conv]
+    assert after and (after[0][0] - i_lost) / 10 < 30  # found again within 30 s (12 m)
+    assert max(err for _, err in after) < 0.35
+    # Without the local step (recovery_area_side_m = 0) the same drift goes to the global start.
+    log = _localize(m, frames, start, StartupSettings(recovery_area_side_m=0.0))
+    assert [v for *_, v in log if v.lost][0].reason.endswith("-> global")

@@ -229,7 +229,7 @@ class FilterOwner:
 
     def _initialize(self, area: StartArea, reason: str, n_particles: int | None = None,
                     is_global: bool = True, source: str | None = None, *, phase: str = "before_frame",
-                    seed: int | None = None, frame: Any = None) -> None:
+                    seed: int | None = None, frame: Any = None, origin_xy: tuple[float, float] | None = None) -> None:
         if seed is None:
             seed = int(self._seed_rng.integers(2**63))
         t, number = (frame.receipt_s, frame.frame_number) if frame is not None else (self._clock(), self._last_frame_number)
@@ -239,7 +239,7 @@ class FilterOwner:
         self.pf.initialize(area, n_particles)
         self.started_from = reason
         if self.supervision.lost is not None:
-            self.supervision.lost.reset(global_start=is_global, start_source=source)
+            self.supervision.lost.reset(global_start=is_global, start_source=source, recovery_origin_xy=origin_xy)
         logger.info("filter initialised from %s: %d particles in %.0f m2 at (%.1f, %.1f)", reason,
                     self.pf.n_particles, area.area_m2, area.centre_x_m, area.centre_y_m)
 
@@ -260,15 +260,20 @@ class FilterOwner:
         self.started_from = d.source
         return True
 
-    def _restart_globally(self, reason: str, obs: Any) -> None:
-        from seetree_appliance.runtime.startup import global_start
+    def _recover(self, verdict: Any, obs: Any) -> None:
+        """A lost verdict: re-initialise about the estimate first, globally when that failed."""
+        from seetree_appliance.runtime.startup import recovery_start
 
-        g = global_start(self.map, self.supervision.startup, None, self.odometry.imu_heading_at(obs.receipt_s),
-                         reason=reason)
-        logger.warning("lost (%s): re-initialising over %s", reason, g.reason)
+        lost = self.supervision.lost
+        est = self.pf.estimate() if self.pf is not None else None
+        d = recovery_start(self.map, self.supervision.startup, verdict,
+                           (est.x_m, est.y_m) if est is not None else None, self.started_from,
+                           lost.travel_since_start_m, self.odometry.imu_heading_at(obs.receipt_s))
+        logger.warning("lost (%s): re-initialising over %s", verdict.reason or verdict.trigger, d.reason)
         self.restarts += 1
-        self._initialize(g.area, g.reason, g.n_particles, True, g.source, phase="after_frame", frame=obs)
-        self.started_from = f"re-initialised: {reason}"
+        self._initialize(d.area, d.reason, d.n_particles, d.source == "global", d.source, phase="after_frame",
+                         frame=obs, origin_xy=(est.x_m, est.y_m) if est is not None else None)
+        self.started_from = d.source
 
     def _source_now(self, t: float) -> str:
         sel = self.supervision.selector
@@ -331,7 +336,7 @@ class FilterOwner:
         if lost is not None:
             verdict = lost.update(pf, obs.xy_m, obs.width_m, obs.is_post, distance_m)
             if verdict.lost:
-                self._restart_globally(verdict.reason or verdict.trigger or "lost", obs)
+                self._recover(verdict, obs)
 
     def set_configured_source(self, source: str) -> None:
         self.configured_source = self.odometry_source = str(source)

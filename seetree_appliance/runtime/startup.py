@@ -96,6 +96,20 @@ class StartupSettings:
     start_timeout_m: float = _key(30.0, unit="m", lo=1.0, hi=10000.0,
                                   doc="a checkpoint/GNSS start not converged after this travel is abandoned")
     fit_particles: int = _key(128, lo=8, hi=100_000, doc="particles drawn by weight to score a frame's fit")
+    recovery_area_side_m: float = _key(4.0, unit="m", lo=0.0, hi=200.0,
+                                       doc="a converged filter whose detections stop fitting restarts in this "
+                                           "square about its estimate first (a drift); 0: straight to the "
+                                           "global start")
+    recovery_max_shift_m: float = _key(2.0, unit="m", lo=0.1, hi=100.0,
+                                       doc="a restart about the estimate that converges farther than this from it "
+                                           "found a look-alike, not the drifted vehicle: go global")
+    recovery_confirm_log: float = _key(-1.5, lo=-50.0, hi=0.0,
+                                       doc="after a restart about the estimate converges, the mean fit of its next "
+                                           "lost_window_frames frames must reach this (a drift found again fits "
+                                           "well; a look-alike place fits worse)")
+    recovery_timeout_m: float = _key(10.0, unit="m", lo=1.0, hi=10000.0,
+                                     doc="a restart about the estimate not converged after this travel: go global "
+                                         "(a drift is found again within a few metres)")
 
     def validate(self, source: str = "<settings>") -> "StartupSettings":
         """Self, or a ConfigError naming `source`, [startup] and the key."""
@@ -204,6 +218,31 @@ def global_start(orchard_map: OrchardMap, settings: StartupSettings, configured:
         heading = "headings both ways" if area.both_directions else "headings one way"
     return StartDecision("configured", area, f"{reason + ': ' if reason else ''}{what}, {heading}",
                          _n_particles(area, settings))
+
+
+def recovery_start(orchard_map: OrchardMap, settings: StartupSettings, verdict: "LostVerdict", estimate_xy_m,
+                   last_source: str | None, travel_since_start_m: float, imu_heading_rad: float | None = None,
+                   configured: StartArea | None = None) -> StartDecision:
+    """Where to re-initialise after a lost verdict: escalate from local to global.
+
+    Detections that stop fitting a converged filter are most often a drift of a metre or less
+    (a long headland without trunks): a restart over `recovery_area_side_m` about the estimate
+    finds the vehicle again within metres, where a global restart over an orchard of similar
+    rows can lock onto a wrong row for a while. A kidnapped vehicle is not in that square: the
+    local restart then fails (no convergence within `start_timeout_m`, or the fit fails again
+    soon after), and the next verdict goes global."""
+    reason = verdict.reason or verdict.trigger or "lost"
+    side = settings.recovery_area_side_m
+    fresh_failure = last_source == "recovery" and travel_since_start_m <= settings.start_timeout_m
+    if verdict.trigger == "surprise" and side > 0 and estimate_xy_m is not None and not fresh_failure:
+        x, y = (float(c) for c in estimate_xy_m)
+        h = row_heading_near(orchard_map, x, y)
+        area = _with_heading(StartArea(x, y, side, side, h, h, math.radians(settings.gnss_heading_range_deg), True),
+                             settings, imu_heading_rad)
+        return StartDecision("recovery", area, f"{reason}: {side:.0f} m x {side:.0f} m about the estimate "
+                                               f"({x:.1f}, {y:.1f}) first", _n_particles(area, settings))
+    d = global_start(orchard_map, settings, configured, imu_heading_rad, reason=reason)
+    return StartDecision("global", d.area, d.reason, d.n_particles)
 
 
 def fix_xy_m(fix: GnssFix | None, orchard_map: OrchardMap) -> tuple[float, float] | None:
@@ -369,10 +408,16 @@ class LostDetector:
         self._rng = np.random.default_rng([seed, 4242])
         self.reset(global_start=False)
 
-    def reset(self, global_start: bool, start_source: str | None = None) -> None:
+    def reset(self, global_start: bool, start_source: str | None = None,
+              recovery_origin_xy: tuple[float, float] | None = None) -> None:
         """A new start: forget the fits. `global_start` disables the no-convergence timeout; after
         a "checkpoint" start the fit is watched from the first frame (the cloud is small, so
-        its sample is representative: a vehicle moved while off shows at once)."""
+        its sample is representative: a vehicle moved while off shows at once). A "recovery"
+        start passes the estimate it restarted about: converging farther from it than
+        `recovery_max_shift_m` (after the travel since) is a lost verdict too."""
+        self.recovery_origin_xy = recovery_origin_xy if start_source == "recovery" else None
+        self.recovering = start_source == "recovery"
+        self.confirm_fits: list[float] | None = None
         self.fits: deque[float] = deque(maxlen=self.settings.lost_window_frames)
         self.global_start = bool(global_start)
         self.watch_from_start = start_source == "checkpoint"
@@ -406,7 +451,36 @@ class LostDetector:
             self.fits.append(fit)
         mean = self.fit_log
         verdict = LostVerdict(False, None, "converged" if converged else "localizing", mean)
-        if ((self.ever_converged or self.watch_from_start) and mean is not None
+        shift = None
+        if self.recovery_origin_xy is not None:
+            # Carry the old estimate along with the odometry (heading: the new cloud's, which the
+            # IMU constrains), so that the shift is the correction, not the travel since.
+            est = pf.estimate()
+            d = float(distance_m) if math.isfinite(distance_m) else 0.0
+            ox, oy = self.recovery_origin_xy
+            self.recovery_origin_xy = (ox + d * math.cos(est.heading_rad), oy + d * math.sin(est.heading_rad))
+            if converged:
+                shift = math.hypot(est.x_m - self.recovery_origin_xy[0], est.y_m - self.recovery_origin_xy[1])
+            if shift is not None and shift <= st.recovery_max_shift_m:
+                self.recovery_origin_xy = None  # a drift found again, if the fit confirms it
+                self.confirm_fits = []
+        elif self.confirm_fits is not None and fit is not None:
+            self.confirm_fits.append(fit)
+        confirm = (float(np.mean(self.confirm_fits)) if self.confirm_fits is not None
+                   and len(self.confirm_fits) >= st.lost_window_frames else None)
+        if confirm is not None and confirm >= st.recovery_confirm_log:
+            self.confirm_fits = None  # confirmed: an ordinary converged filter from here
+            self.recovering = False
+        if shift is not None and shift > st.recovery_max_shift_m:
+            verdict = LostVerdict(True, "recovery_moved",
+                                  f"the restart about the estimate converged {shift:.1f} m from it (more than "
+                                  f"{st.recovery_max_shift_m:g} m: a look-alike place, not a drift)", mean)
+        elif confirm is not None and confirm < st.recovery_confirm_log:
+            verdict = LostVerdict(True, "recovery_unconfirmed",
+                                  f"the restart about the estimate converged, but its detections fit only "
+                                  f"{confirm:.2f} per detection over {len(self.confirm_fits)} frames (confirmation "
+                                  f"needs {st.recovery_confirm_log:g}): a look-alike place", mean)
+        elif ((self.ever_converged or self.watch_from_start) and mean is not None
                 and len(self.fits) >= st.lost_window_frames
                 and mean < st.lost_fit_threshold_log):
             verdict = LostVerdict(True, "surprise",
@@ -418,9 +492,9 @@ class LostDetector:
                                   f"not converged for {self.travel_unconverged_m:.0f} m since the last convergence "
                                   f"(limit {st.lost_unconverged_m:g} m)", mean)
         elif (not self.global_start and not self.ever_converged
-              and self.travel_since_start_m > st.start_timeout_m):
+              and self.travel_since_start_m > (limit := st.recovery_timeout_m if self.recovering else st.start_timeout_m)):
             verdict = LostVerdict(True, "no_convergence",
-                                  f"a local start did not converge within {self.travel_since_start_m:.0f} m "
-                                  f"(limit {st.start_timeout_m:g} m)", mean)
+                                  f"a local {'restart' if self.recovering else 'start'} did not converge within "
+                                  f"{self.travel_since_start_m:.0f} m (limit {limit:g} m)", mean)
         self.last = verdict
         return verdict
