@@ -68,3 +68,26 @@ def test_no_samples_means_no_increment():
     assert odo.imu_heading_at(0.0) is None
     with pytest.raises(ValueError):
         odo.increment("teleport", 0.0, 1.0)
+
+
+def test_causal_heading_increments_add_up_through_a_turn():
+    """The owner gives a frame's step only the samples received up to the frame, so the newest
+    IMU sample is up to 10 ms older than the frame. Heading increments must still add up to the
+    turn: a 0.3 rad/s turn over 20 s at 15 fps, frames between the 100 Hz IMU samples."""
+    odo = LiveOdometry()
+    rate_rps = 0.3
+    imu_t = np.arange(0.0, 21.0, 0.01)
+    frames = 0.0037 + np.arange(1, 300) / 15.0
+    given = 0
+    total = 0.0
+    for t0, t1 in zip(frames[:-1], frames[1:]):
+        while given < imu_t.size and imu_t[given] <= t1:
+            odo.add_imu(float(imu_t[given]), float(np.angle(np.exp(1j * rate_rps * imu_t[given]))))
+            odo.add_wheel(float(imu_t[given]), 1.0, rate_rps)
+            given += 1
+        inc = odo.increment("wheel_imu", float(t0), float(t1))
+        total += inc.dheading_rad
+    expected = rate_rps * (frames[-1] - frames[0])
+    assert total == pytest.approx(expected, abs=2e-3)  # it lost ~0.4 rad when each end was clamped
+    assert odo.imu_heading_at(float(frames[-1])) == pytest.approx(np.angle(np.exp(1j * rate_rps * frames[-1])),
+                                                                  abs=1e-3)

@@ -25,6 +25,7 @@ import numpy as np
 from seetree_appliance.odometry.increments import ODOMETRY_SOURCES
 
 USES_IMU = {"wheel": False, "wheel_imu": True, "gnss": True, "visual": True}
+EXTRAPOLATE_S = 0.1  # the longest the IMU yaw is carried past its newest sample
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,7 @@ class LiveOdometry:
         self._vo: deque = deque()  # (t, forward_m or nan)
         self._last_vo_speed = 0.0
         self._unwrap_last: float | None = None
+        self._yaw_end: tuple[float, float] | None = None  # (t, yaw) the last heading increment ended on
 
     # -- feeding ---------------------------------------------------------------------------
     def add_wheel(self, t_s: float, speed_mps: float, yaw_rate_rps: float) -> None:
@@ -80,13 +82,27 @@ class LiveOdometry:
         return self._gnss[-1] if self._gnss else None
 
     def _imu_yaw(self, t_s: float) -> float | None:
+        """The unwrapped yaw at `t_s`: interpolated; past the newest sample, extrapolated at the
+        last two samples' rate for up to EXTRAPOLATE_S (the owner applies only the samples up to
+        a frame, so the newest is up to one IMU period older than the frame)."""
         if not self._imu:
             return None
+        t_last, y_last = self._imu[-1]
+        if t_s > t_last and len(self._imu) >= 2:
+            t_prev, y_prev = self._imu[-2]
+            if t_last > t_prev:
+                return y_last + (y_last - y_prev) / (t_last - t_prev) * min(t_s - t_last, EXTRAPOLATE_S)
         t, yaw = np.array(self._imu).T
         return float(np.interp(t_s, t, yaw))
 
     def _imu_dheading(self, t0: float, t1: float) -> float | None:
-        a, b = self._imu_yaw(t0), self._imu_yaw(t1)
+        """Yaw(t1) - yaw(t0), where yaw(t0) is the value the previous increment ended on when it
+        ended at t0: consecutive increments then add up to the yaw change over all of them, even
+        though the end of each was extrapolated (samples after it had not arrived yet)."""
+        a = self._yaw_end[1] if self._yaw_end is not None and self._yaw_end[0] == t0 else self._imu_yaw(t0)
+        b = self._imu_yaw(t1)
+        if b is not None:
+            self._yaw_end = (t1, b)
         return None if a is None or b is None else b - a
 
     def _wheel_integrals(self, t0: float, t1: float) -> tuple[float, float] | None:
