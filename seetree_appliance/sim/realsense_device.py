@@ -78,8 +78,12 @@ class SimulatedD435:
     def __init__(self, scene: Scene, trajectory: Trajectory, *, preset: str | CameraPreset = "848x480@15",
                  camera: CameraConfig | None = None, lighting: str = "sun", camera_height_m: float = 0.6,
                  start_s: float = 0.0, seed: int = 0, clock: Callable[[], float] = time.monotonic,
-                 prerender: int = 8, serial: str = SERIAL) -> None:
+                 prerender: int = 8, serial: str = SERIAL, render_threads: int | None = None) -> None:
         self.preset = camera_preset(preset)
+        # One render thread keeps up with 15 fps at 848x480 (30 fps on one core, docs/performance.md)
+        # and leaves the other core to the appliance the camera feeds: a real camera costs its host
+        # nothing. Faster presets render on every core.
+        self.render_threads = render_threads if render_threads is not None else (1 if self.preset.fps <= 15 else 0)
         self.camera = camera or CameraConfig()
         self.config = RenderConfig.from_presets(self.preset.size_name, lighting, self.camera,
                                                 camera_height_m=camera_height_m)
@@ -274,6 +278,10 @@ class SimulatedD435:
 
     def _render_loop(self, n: int, frames: queue.Queue, stop: threading.Event) -> None:
         try:
+            if self.render_threads:
+                import numba
+
+                numba.set_num_threads(min(self.render_threads, numba.config.NUMBA_NUM_THREADS))  # this thread's
             while not stop.is_set():
                 if self.drive_time_s(n) > self.trajectory.duration_s:
                     logger.info("simulated D435: end of the drive at frame %d", n)
