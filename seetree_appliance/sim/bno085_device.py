@@ -51,6 +51,7 @@ Unplugged, every transfer fails with EREMOTEIO, as a bus without the device does
 
 from __future__ import annotations
 
+import collections
 import errno
 import logging
 import math
@@ -72,6 +73,7 @@ import numpy as np
 from seetree_appliance.sim.sensors import ImuOrientation
 
 logger = logging.getLogger("seetree.sim.bno085")
+LOG_KEEP_REPORTS = 6000  # a minute of reports at 100 Hz
 
 FLAG, ESCAPE = 0x7E, 0x7D
 PROTOCOL_SHTP = 0x01
@@ -236,7 +238,9 @@ class Bno085Emulator:
         self._dir = (Path(tempfile.mkdtemp(prefix="bno085-")) if self._own_dir else
                      Path(link_dir if link_dir is not None else tempfile.gettempdir()))
         self.path = str(self._dir / "ttyBNO085")
-        self.log: list[EmittedReport] = []
+        # The reports sent in the last minute (tests compare them with what the driver read); bounded,
+        # since the emulator runs inside the appliance for a whole simulated drive.
+        self.log: collections.deque[EmittedReport] = collections.deque(maxlen=LOG_KEEP_REPORTS)
         self.last_error = ""
         self.enabled = threading.Event()  # set while a rotation vector streams
         self.counts = {"host_packets": 0, "packets_sent": 0, "reports_sent": 0, "resets": 0,

@@ -38,6 +38,7 @@ unplugged it does not exist, as /dev/ttyACM0 vanishes when the USB cable is pull
 
 from __future__ import annotations
 
+import collections
 import datetime as _dt
 import math
 import os
@@ -54,6 +55,8 @@ from typing import Any
 import numpy as np
 
 from seetree_appliance.sensors.ubx_config import UBX_ERRORS
+
+SENT_KEEP_EPOCHS = 600  # a minute of epochs at 10 Hz
 
 NMEA_IDS = {"GGA": 0x00, "GLL": 0x01, "GSA": 0x02, "GSV": 0x03, "RMC": 0x04, "VTG": 0x05, "GRS": 0x06,
             "GST": 0x07, "ZDA": 0x08, "GBS": 0x09, "DTM": 0x0A, "GNS": 0x0D, "VLW": 0x0F}
@@ -244,7 +247,9 @@ class SimulatedZedF9P:
         self.layers: dict[str, dict[str, Any]] = {"RAM": {}, "BBR": {}, "Flash": {}}
         # what happened
         self.received: list[ReceivedUbx] = []
-        self.sent: list[SentEpoch] = []
+        # the epochs of the last minute (bounded: the device runs for a whole drive); sent_count: all
+        self.sent: collections.deque[SentEpoch] = collections.deque(maxlen=SENT_KEEP_EPOCHS)
+        self.sent_count = 0
         self.ignored_bytes = 0
         self.dropped_bytes = 0
         self.finished = threading.Event()  # the run's last epoch has been written
@@ -320,7 +325,7 @@ class SimulatedZedF9P:
     def wait_epochs(self, n: int, timeout_s: float) -> bool:
         """True once `n` epochs have been written (counting those lost while unplugged)."""
         with self._cond:
-            return self._cond.wait_for(lambda: len(self.sent) >= n, timeout=timeout_s)
+            return self._cond.wait_for(lambda: self.sent_count >= n, timeout=timeout_s)
 
     def wait_received(self, n: int, timeout_s: float) -> bool:
         with self._cond:
@@ -466,6 +471,7 @@ class SimulatedZedF9P:
             self._write(nmea_sentence(bodies[k], corrupt=hit is not None))
         with self._cond:
             self.sent.append(SentEpoch(epoch, tuple(kinds), tuple(corrupted), plugged))
+            self.sent_count += 1
             self._cond.notify_all()
 
     def _read_master(self) -> None:

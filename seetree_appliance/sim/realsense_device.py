@@ -51,6 +51,7 @@ from seetree_appliance.sim.sensors import camera_poses
 from seetree_appliance.sim.trajectory import Trajectory
 
 logger = logging.getLogger("seetree.sim.realsense")
+SENT_KEEP_FRAMES = 900  # the frames of the last minute at 15 fps (tests look frames up by number)
 
 DEPTH_UNITS_M = 0.001
 SERIAL = "SIM-D435-0001"
@@ -293,6 +294,8 @@ class SimulatedD435:
                 t = time.perf_counter()
                 rgb, depth, pose = self._render(self._renderer, n)
                 self.render_ms.append((time.perf_counter() - t) * 1e3)
+                if len(self.render_ms) > 2 * SENT_KEEP_FRAMES:
+                    del self.render_ms[:SENT_KEEP_FRAMES]
                 item = (n, rgb, depth, pose)
                 while not stop.is_set():
                     try:
@@ -333,6 +336,8 @@ class SimulatedD435:
                     if bpp == 2:
                         f.depth_units = DEPTH_UNITS_M
                     sensor.on_video_frame(f)
+                if len(self.sent) >= SENT_KEEP_FRAMES:  # bounded: the device runs for a whole drive
+                    del self.sent[next(iter(self.sent))]
                 self.sent[n] = SentFrame(n, self.drive_time_s(n), ts_ms, self._clock(), pose,
                                          frame_crc(rgb), frame_crc(depth))
         except BaseException as exc:
