@@ -22,6 +22,8 @@ from typing import Any, Mapping
 from seetree_appliance import tomlschema
 from seetree_appliance.errors import ConfigError
 from seetree_appliance.outputs.nmea_server import NmeaSettings
+from seetree_appliance.display.settings import DisplaySettings
+from seetree_appliance.display.tuning import WidthPipelineConfig
 from seetree_appliance.outputs.status_http import HttpSettings
 from seetree_appliance.runtime.checkpoint import CheckpointSettings
 from seetree_appliance.runtime.gnss_health import GnssHealthSettings
@@ -197,6 +199,8 @@ class AppConfig:
     gnss_health: GnssHealthSettings = field(default_factory=GnssHealthSettings)
     nmea_output: NmeaSettings = field(default_factory=NmeaSettings)
     http_output: HttpSettings = field(default_factory=HttpSettings)
+    display: DisplaySettings = field(default_factory=DisplaySettings)
+    width_pipeline: WidthPipelineConfig = field(default_factory=WidthPipelineConfig)
 
 
 SECTIONS: dict[str, type] = {
@@ -218,6 +222,8 @@ SECTIONS: dict[str, type] = {
     "gnss_health": GnssHealthSettings,
     "nmea_output": NmeaSettings,
     "http_output": HttpSettings,
+    "display": DisplaySettings,
+    "width_pipeline": WidthPipelineConfig,
 }
 
 
@@ -265,6 +271,7 @@ def _check_across_keys(cfg: AppConfig, path: str) -> None:
     cfg.gnss_health.validate(path)
     cfg.nmea_output.check(path)
     cfg.http_output.check(path)
+    cfg.width_pipeline.check(path)
     enabled = [name for name, src in (("camera", cfg.camera.source), ("gnss", cfg.gnss.source),
                                       ("imu", cfg.imu.source), ("wheel", cfg.wheel.source)) if src != "none"]
     cfg.watchdog.check_available(enabled, path)
@@ -292,8 +299,9 @@ def with_values(cfg: AppConfig, **sections: Mapping[str, Any]) -> AppConfig:
 
 
 def to_toml(cfg: AppConfig, sections: tuple[str, ...] | None = None) -> str:
-    """The configuration as TOML text with each key's unit and doc as a comment."""
-    return _SCHEMA.render(cfg, sections, comments="inline")
+    """The configuration as TOML text with each key's unit and doc as a comment. Floats are
+    written exactly (shortest repr), so that the text reads back to the same config."""
+    return _SCHEMA.render(cfg, sections, comments="inline", ndigits=None)
 
 
 __all__ = ["AppConfig", "CameraConfig", "GnssConfig", "ImuConfig", "KeySpec", "LocalizationConfig", "MapConfig",

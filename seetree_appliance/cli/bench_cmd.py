@@ -1,4 +1,4 @@
-"""`seetree bench filter`: time the particle filter's step (see docs/performance.md)."""
+"""`seetree bench filter`: time the particle filter's step; `seetree bench display`: the live page (docs/performance.md, docs/display.md)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,29 @@ def register(subparsers) -> None:
     f.add_argument("--all-cores", action="store_true",
                    help="do not pin the process to one CPU core (default: pin to one core)")
     f.set_defaults(func=_filter)
+    d = sub.add_parser("display", help="the live page's load time and updates with several browser clients")
+    d.add_argument("--config", default="seetree_appliance/data/configs/laptop-sim.toml",
+                   help="an appliance config with simulated devices (default: %(default)s)")
+    d.add_argument("--clients", type=int, default=5, help="browser windows on the live view")
+    d.add_argument("--watch-s", type=float, default=20.0, help="seconds to count updates with all of them open")
+    d.add_argument("--json", help="write the figures to this JSON file")
+    d.set_defaults(func=_display)
     p.set_defaults(func=lambda a: p.print_help() or 2)
+
+
+def _display(args) -> int:
+    from seetree_appliance.bench.display import run_display_bench
+    from seetree_appliance.errors import SeeTreeError
+
+    if not 1 <= args.clients <= 20 or args.watch_s <= 0:
+        raise SeeTreeError("--clients must be 1..20 and --watch-s > 0")
+    result = run_display_bench(args.config, args.clients, args.watch_s)
+    for key, value in result.items():
+        print(f"  {key}: {value}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(result, fh, indent=2)
+    return 0
 
 
 def _filter(args) -> int:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields, replace
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -188,3 +189,35 @@ def as_dict(obj) -> dict:
         v = getattr(obj, f.name)
         out[f.name] = as_dict(v) if hasattr(v, "__dataclass_fields__") else v
     return out
+
+
+# The filter parameters an operator may change while the appliance runs (the display's
+# parameter form): "group.field" -> (lowest, highest, unit, what it does). Anything else
+# (the camera view, which the view table is built from; the map clearance) needs a restart.
+TUNABLE_PARAMS: dict[str, tuple[float, float, str, str]] = {
+    "trunk.range_sd_m": (0.02, 1.0, "m", "spread of a detection's range about the mapped trunk's"),
+    "trunk.bearing_sd_rad": (0.01, 0.5, "rad", "spread of a detection's bearing"),
+    "trunk.width_sd_m": (0.002, 0.1, "m", "spread of a measured width about the mapped width"),
+    "trunk.frame_tempering": (0.01, 1.0, "", "exponent on each frame's trunk likelihood (lower: more cautious)"),
+    "trunk.detection_prob": (0.0, 0.99, "", "chance a trunk in view is detected (negative evidence)"),
+    "orientation.heading_sd_rad": (0.05, 3.14, "rad", "spread of the IMU heading term"),
+    "resampling.min_particles_converged": (200, 20000, "", "fewest particles once converged"),
+}
+
+
+def with_overrides(params: FilterParams, overrides: dict[str, float]) -> FilterParams:
+    """`params` with some TUNABLE_PARAMS replaced; ValueError naming the first bad one."""
+    groups: dict[str, dict[str, Any]] = {}
+    for name, value in overrides.items():
+        if name not in TUNABLE_PARAMS:
+            raise ValueError(f"{name!r} is not a parameter that can be changed while running; "
+                             f"choose from {', '.join(TUNABLE_PARAMS)}")
+        lo, hi, unit, _ = TUNABLE_PARAMS[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"{name} must be a number (got {value!r})")
+        if not lo <= value <= hi:
+            raise ValueError(f"{name} must be between {lo:g} and {hi:g}{' ' + unit if unit else ''} (got {value:g})")
+        group, field_name = name.split(".")
+        current = getattr(getattr(params, group), field_name)
+        groups.setdefault(group, {})[field_name] = type(current)(value)
+    return replace(params, **{g: replace(getattr(params, g), **vals) for g, vals in groups.items()})

@@ -2,7 +2,7 @@
 
     server = StatusHttpServer(hub, HttpSettings(port=8080)).start()
     # GET /api/status   the latest ApplianceStatus.as_dict() as JSON (?particles=1 adds the sample)
-    # GET /api/stream   text/event-stream: one `event: status` per snapshot, `id:` = seq
+    # GET /api/stream   text/event-stream: one `event: status` per snapshot, `id:` = seq (?particles=1 too)
     # GET /healthz      200 {"ok": true, ...} while snapshots are fresh, else 503
     server.stop()     # idempotent; closes every connection, returns within about a second
 
@@ -510,11 +510,12 @@ class StatusHttpServer:
     def _get_stream(self, request: Request) -> Response:
         with self._lock:
             self.counts["streams"] += 1
+        particles = request.query.get("particles", "") in ("1", "true", "yes")
         return Response(200, content_type="text/event-stream; charset=utf-8",
                         headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
-                        stream=self._events())
+                        stream=self._events(particles))
 
-    def _events(self) -> Iterator[bytes]:
+    def _events(self, with_particles: bool = False) -> Iterator[bytes]:
         s = self.settings
         yield b"retry: 1000\n\n"
         last_seq = -1
@@ -535,7 +536,7 @@ class StatusHttpServer:
                 last_output = last_sent
                 with self._lock:
                     self.counts["stream_events"] += 1
-                yield b"id: %d\nevent: status\ndata: %s\n\n" % (status.seq, status_json(status))
+                yield b"id: %d\nevent: status\ndata: %s\n\n" % (status.seq, status_json(status, with_particles))
             elif self._clock() - last_output >= s.keepalive_s:
                 last_output = self._clock()
                 yield b": keepalive\n\n"

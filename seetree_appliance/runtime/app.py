@@ -12,6 +12,7 @@ and its live lines and summary give the error against it.
 
 from __future__ import annotations
 
+import array
 import logging
 import math
 import os
@@ -67,7 +68,10 @@ class Appliance:
         self.observations = SampleQueue(8)
         self.perception = self._build_perception()
         self.owner = self._build_owner()
-        self.track: list[tuple[float, float, float, bool, float | None]] = []  # (t, x, y, converged, error)
+        # For the summary, in constant memory per estimate (the appliance runs for days): the first
+        # convergence, and the errors against the simulated truth from then on (8 bytes each).
+        self.first_converged: tuple[float, float | None] | None = None  # (t, error)
+        self.errors_after_convergence = array.array("d")
         self.rss_mb: list[tuple[float, float]] = []  # (t since start, resident MiB), once a second
         self._last_print_s = -1e9
         self._t0: float | None = None
@@ -78,10 +82,20 @@ class Appliance:
             from seetree_appliance.outputs.nmea_server import NmeaServer
 
             self.outputs.append(("NMEA server", NmeaServer(self.hub, cfg.nmea_output)))
+        self.display = None
         if cfg.http_output.enabled:
             from seetree_appliance.outputs.status_http import StatusHttpServer
 
-            self.outputs.append(("HTTP status", StatusHttpServer(self.hub, cfg.http_output)))
+            http = StatusHttpServer(self.hub, cfg.http_output)
+            self.outputs.append(("HTTP status", http))
+            if cfg.display.enabled:
+                from seetree_appliance.display.context import DisplayContext
+                from seetree_appliance.display.server import Display
+                from seetree_appliance.display.web import TokenAuth
+
+                ctx = DisplayContext(self.hub, self.map, cfg, source if os.path.isfile(source) else None,
+                                     TokenAuth(cfg.display.token), owner=self.owner, perception=self.perception)
+                self.display = Display(ctx, cfg.display).register(http)
         self.recorder = None
         if cfg.recording.enabled:
             from seetree_appliance.runtime.recorder import Recorder
@@ -154,7 +168,7 @@ class Appliance:
             raise ConfigError(self.source, "odometry = visual needs [perception] visual_odometry = orb or sift",
                               section="localization", key="odometry")
         return PerceptionWorker(self.threads["camera"].queue, self.observations, self.mount, segmenter,
-                                visual_odometry=vo, clock=self._clock)
+                                visual_odometry=vo, clock=self._clock, width_settings=self.cfg.width_pipeline)
 
     def _build_owner(self) -> FilterOwner:
         odometry = self.cfg.localization.odometry
@@ -240,6 +254,8 @@ class Appliance:
         for name, server in self.outputs:
             server.start()
             logger.info("%s on %s:%d", name, *server.address)
+        if self.display is not None:
+            self.display.announce(self.emit)
         self._t0 = self._clock()  # the simulated drive's time zero: its devices start now
         if self.rig is not None:
             self.rig.start()
@@ -269,6 +285,8 @@ class Appliance:
             t = self._clock() - (self._t0 or self._clock())
             if not self.rss_mb or t - self.rss_mb[-1][0] >= 1.0:
                 self.rss_mb.append((t, resident_mb()))
+                if len(self.rss_mb) > 7200:  # two hours at 1 Hz: keep the first reading and the last hour
+                    del self.rss_mb[1:3601]
             if self._hang_after_s is not None and self._clock() - (self._t0 or 0.0) >= self._hang_after_s:
                 if not self.owner.hang.is_set():
                     logger.warning("fault injection: the filter loop hangs now")
@@ -289,7 +307,9 @@ class Appliance:
         self._stopped = True
         self.notifier.stopping()
         problems = []
-        for name, stop in (("watchdog", self.watchdog.stop), *((n, o.stop) for n, o in self.outputs),
+        for name, stop in (("watchdog", self.watchdog.stop),
+                           ("display", self.display.close if self.display is not None else (lambda: True)),
+                           *((n, o.stop) for n, o in self.outputs),
                            ("filter loop", self.owner.stop), ("perception", self.perception.stop),
                            *((f"sensor {n}", t.stop) for n, t in self.threads.items()),
                            ("recorder", (lambda: self.recorder.close(timeout_s=3.0)) if self.recorder else (lambda: True)),
@@ -317,7 +337,10 @@ class Appliance:
             truth = self.truth_xy_at(now)
             if truth is not None:
                 err = math.hypot(status.x_m - truth[0], status.y_m - truth[1])
-            self.track.append((now, status.x_m, status.y_m, status.converged, err))
+            if self.first_converged is None and status.converged:
+                self.first_converged = (now, err)
+            if self.first_converged is not None and err is not None:
+                self.errors_after_convergence.append(err)
         if self.emit is not None and now - self._last_print_s >= self.print_interval_s:
             self._last_print_s = now
             t = now - (self._t0 or now)
@@ -362,14 +385,13 @@ class Appliance:
         if self.rss_mb:
             warm = [m for t, m in self.rss_mb if t >= 30.0] or [m for _, m in self.rss_mb]
             out["rss_mb"] = {"after_30_s": round(warm[0], 1), "end": round(warm[-1], 1), "max": round(max(warm), 1)}
-        conv = next((i for i, tr in enumerate(self.track) if tr[3]), None)
-        if conv is not None and self._t0 is not None:
-            t_conv = self.track[conv][0]
+        if self.first_converged is not None and self._t0 is not None:
+            t_conv = self.first_converged[0]
             out["time_to_convergence_s"] = round(t_conv - self._t0, 2)
             if self.rig is not None:
                 truth = self.rig.run.truth.sample(np.array([t_conv - self._t0]))
                 out["distance_to_convergence_m"] = round(float(truth["distance_m"][0]), 2)
-            errs = np.array([tr[4] for tr in self.track[conv:] if tr[4] is not None])
+            errs = np.array(self.errors_after_convergence, dtype=np.float64)  # a copy: the list grows on
             if errs.size:
                 out.update(error_at_convergence_m=round(float(errs[0]), 3),
                            error_after_convergence_p95_m=round(float(np.percentile(errs, 95)), 3),

@@ -48,7 +48,8 @@ class FilterEvent:
 
     receipt_s: float  # the frame's receipt stamp (commands: the owner's clock)
     frame_number: int
-    kind: str  # "initialize", "reset" or "odometry" (a new configured odometry source, in `source`)
+    kind: str  # "initialize", "reset", "odometry" (the new configured source in `source`), "pause",
+    # "resume", "params" (every parameter override now in force, as JSON in `reason`)
     phase: str  # one of PHASES
     reason: str = ""
     source: str = ""  # the start policy's source tag ("checkpoint", "gnss", "configured", "global", ...)

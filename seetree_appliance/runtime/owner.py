@@ -28,6 +28,7 @@ generator (drawn from `filter_seed`): with the sensor samples, what replay needs
 from __future__ import annotations
 
 import heapq
+import json
 import logging
 import math
 import queue
@@ -73,7 +74,7 @@ class Supervision:
 
 @dataclass(frozen=True)
 class Command:
-    kind: str  # "reset", "start_area", "odometry"
+    kind: str  # "reset", "start_area", "odometry", "pause", "resume", "params" (see _apply_commands)
     value: Any = None
 
 
@@ -105,6 +106,8 @@ class FilterOwner:
         self._pending: list[tuple[float, int, int, str, Any]] = []  # heap of samples not yet applied
         self._pending_n = 0
         self._last_frame_number = -1
+        self.paused = False  # the display's "stop": frames are not stepped until "resume"
+        self.param_overrides: dict[str, float] = {}  # localization.params.TUNABLE_PARAMS set from the display
         self._clock = clock
         self.odometry = LiveOdometry()
         self.commands: queue.Queue[Command] = queue.Queue()
@@ -179,6 +182,13 @@ class FilterOwner:
                 self.set_configured_source(cmd.value)
                 self._emit(FilterEvent(self._clock(), self._last_frame_number, "odometry", "command", "command",
                                        source=str(cmd.value)))
+            elif cmd.kind in ("pause", "resume"):
+                self.set_paused(cmd.kind == "pause")
+                self._emit(FilterEvent(self._clock(), self._last_frame_number, cmd.kind, "command", "command"))
+            elif cmd.kind == "params":
+                self.set_params(dict(cmd.value))
+                self._emit(FilterEvent(self._clock(), self._last_frame_number, "params", "command",
+                                       json.dumps(self.param_overrides, sort_keys=True)))
 
     def _drain(self, name: str) -> list:
         q = self.sensor_queues.get(name)
@@ -236,6 +246,10 @@ class FilterOwner:
         self._emit(FilterEvent.initialize(t, number, phase, area, seed=seed, n_particles=n_particles, reason=reason,
                                           source=source, is_global=is_global))
         self.pf = self.filter_factory(self.configured_source, seed)
+        if self.param_overrides:
+            from seetree_appliance.localization.params import with_overrides
+
+            self.pf.params = with_overrides(self.pf.params, self.param_overrides)
         self.pf.initialize(area, n_particles)
         self.started_from = reason
         if self.supervision.lost is not None:
@@ -297,6 +311,8 @@ class FilterOwner:
         t = obs.receipt_s
         self._apply_samples_until(t)
         self.odometry.add_vo(t, obs.vo_forward_m)
+        if self.paused:
+            return self._publish(obs)
         if self.pf is None:
             if not self._start(obs):  # waiting for the first GNSS fix
                 return self._publish(obs)
@@ -338,6 +354,23 @@ class FilterOwner:
             if verdict.lost:
                 self._recover(verdict, obs)
 
+    def set_paused(self, paused: bool) -> None:
+        self.paused = bool(paused)
+        if self.paused:
+            self._last_frame_s = None  # no increment across the pause: the next frame widens the cloud
+        logger.info("filter %s by command", "paused" if self.paused else "resumed")
+
+    def set_params(self, overrides: dict[str, float]) -> None:
+        """Apply TUNABLE_PARAMS to the running filter and every later one (ValueError when out of bounds)."""
+        from seetree_appliance.localization.params import FilterParams, with_overrides
+
+        merged = {**self.param_overrides, **overrides}
+        checked = with_overrides(self.pf.params if self.pf is not None else FilterParams(), merged)
+        if self.pf is not None:
+            self.pf.params = checked
+        self.param_overrides = merged
+        logger.info("filter parameters now %s", merged)
+
     def set_configured_source(self, source: str) -> None:
         self.configured_source = self.odometry_source = str(source)
         logger.info("odometry source now %s", self.configured_source)
@@ -363,6 +396,8 @@ class FilterOwner:
             missing = [h.name for h in health if h.name in self.required_sensors and not h.fresh]
             state = "waiting_for_sensors"
             message = ("waiting for " + ", ".join(missing)) if missing else "waiting for the start position"
+            if self.paused:
+                state, message = "paused", "filter stopped from the display"
             particles = ()
         else:
             est = pf.estimate()
@@ -377,6 +412,8 @@ class FilterOwner:
             stale = [h.name for h in health if h.name in self.required_sensors and not h.fresh]
             state = "degraded" if stale else ("converged" if est.converged else "localizing")
             message = ("stale: " + ", ".join(stale)) if stale else ""
+            if self.paused:
+                state, message = "paused", "filter stopped from the display (the last estimate, not updated)"
             particles = tuple(map(tuple, pf.particle_sample(PARTICLE_SAMPLE).round(3).tolist()))
         self.state = state
         speed = None

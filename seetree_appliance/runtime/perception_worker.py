@@ -46,7 +46,7 @@ class CameraMount:
 class PerceptionWorker:
     def __init__(self, frames: SampleQueue, out: SampleQueue, mount: CameraMount, segmenter: Any,
                  *, visual_odometry: str | None = None, clock: Callable[[], float] = time.monotonic,
-                 on_frame: Callable[[Any], None] | None = None) -> None:
+                 on_frame: Callable[[Any], None] | None = None, width_settings: Any = None) -> None:
         self.frames = frames
         self.out = out
         self.mount = mount
@@ -54,11 +54,13 @@ class PerceptionWorker:
         self.visual_odometry = visual_odometry
         self._clock = clock
         self.on_frame = on_frame  # every frame it processes, before processing (the recorder)
+        self.width_settings = width_settings  # config [width_pipeline] (None: the pipeline's defaults)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="perception", daemon=True)
         self._pipeline = None
         self._intrinsics_key = None
         self._vo = None
+        self.latest: tuple[Any, Any] | None = None  # (RgbdFrame, width FrameResult) of the newest frame
         self.processed = 0
         self.skipped = 0  # frames dropped because a newer one was waiting
         self.errors = 0
@@ -111,7 +113,13 @@ class PerceptionWorker:
         if key != self._intrinsics_key:  # the camera's own intrinsics (read from the device at open)
             intr = Intrinsics(w, h, frame.fx_px, frame.fy_px, frame.cx_px, frame.cy_px,
                               frame.depth_scale_m_per_unit, "camera device")
-            self._pipeline = WidthPipeline(WidthPipelineParams(intrinsics=intr), segmenter=self.segmenter)
+            if self.width_settings is not None:  # [width_pipeline], as the tuning page saved it
+                from seetree_appliance.display.tuning import pipeline_params
+
+                params = pipeline_params(self.width_settings, intr)
+            else:
+                params = WidthPipelineParams(intrinsics=intr)
+            self._pipeline = WidthPipeline(params, segmenter=self.segmenter)
             if self.visual_odometry:
                 from seetree_appliance.odometry.visual import VisualOdometry
                 from seetree_appliance.odometry.visual_params import VisualOdometryParams
@@ -125,6 +133,7 @@ class PerceptionWorker:
         t0 = self._clock()
         pipeline = self._pipeline_for(frame)
         result = pipeline.run(frame.rgb, frame.depth_mm, source=f"camera frame {frame.frame_number}")
+        self.latest = (frame, result)  # for the display's camera picture (read-only references)
         trunks = result.trunks
         xy = self.mount.to_vehicle([t.position_m[0] for t in trunks], [t.position_m[1] for t in trunks])
         vo = float("nan")

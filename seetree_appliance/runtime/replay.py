@@ -64,6 +64,13 @@ class _ReplayOwner(FilterOwner):
             self._last_frame_s = None
         elif ev.kind == "odometry":
             self.set_configured_source(ev.source)
+        elif ev.kind in ("pause", "resume"):
+            self.set_paused(ev.kind == "pause")
+        elif ev.kind == "params":
+            import json
+
+            self.param_overrides = {}
+            self.set_params(json.loads(ev.reason))
         elif ev.kind == "initialize":
             self._initialize(ev.area, ev.reason, ev.n_particles or None, ev.is_global, ev.source or None,
                              phase=ev.phase, seed=ev.seed, frame=obs)
@@ -284,4 +291,5 @@ def _perception_worker(cfg, meta: dict[str, str], model_path: str | None, check_
     providers = tuple(s.strip() for s in p.providers.split(",") if s.strip())
     segmenter = Segmenter(model, SegmenterConfig(providers=providers, source=model))
     mount = CameraMount(cfg.camera.lever_arm_x_m, cfg.camera.lever_arm_y_m, math.radians(cfg.camera.yaw_deg))
-    return PerceptionWorker(SampleQueue(1), SampleQueue(1), mount, segmenter, visual_odometry=None)
+    return PerceptionWorker(SampleQueue(1), SampleQueue(1), mount, segmenter, visual_odometry=None,
+                            width_settings=cfg.width_pipeline)

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-STATES = ("starting", "waiting_for_sensors", "localizing", "converged", "degraded", "stopping")
+STATES = ("starting", "waiting_for_sensors", "localizing", "converged", "degraded", "paused", "stopping")
 
 
 @dataclass(frozen=True)
