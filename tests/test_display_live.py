@@ -137,9 +137,15 @@ def test_the_live_view_updates_as_the_vehicle_moves(appliance, chrome):
     start_truth = app.truth_xy_at(time.monotonic())
     start_page = page_xy()
     seq0 = int(canvas.get_attribute("data-seq"))
-    # the simulated vehicle drives on (~0.4 m/s): wait for 1.2 m of it, then the page must be there too
+    # The simulated vehicle drives on (~0.4 m/s): after 1.2 m of it, the page shows the appliance's
+    # newest estimate (within the few centimetres one SSE hop lags), which has moved with it.
     wait_for(lambda: math.dist(app.truth_xy_at(time.monotonic()), start_truth) > 1.2, 20, "the vehicle to drive on")
-    wait.until(lambda d: math.dist(page_xy(), app.truth_xy_at(time.monotonic())) < 0.5)
+
+    def page_at_the_newest_estimate():
+        s = app.hub.latest()
+        return s.x_m is not None and math.dist(page_xy(), (s.x_m, s.y_m)) < 0.15
+
+    wait.until(lambda d: page_at_the_newest_estimate())
     assert math.dist(page_xy(), start_page) > 0.7 and int(canvas.get_attribute("data-seq")) > seq0 + 5
     assert chrome.find_element(By.ID, "where").text.strip()
     assert chrome.find_element(By.ID, "sensors").text.count("Hz") >= 4
