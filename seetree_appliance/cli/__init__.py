@@ -27,6 +27,7 @@ COMMAND_MODULES = (
     "seetree_appliance.cli.doctor_cmd",
     "seetree_appliance.cli.run_cmd",
     "seetree_appliance.cli.replay_cmd",
+    "seetree_appliance.cli.selftest_cmd",
 )
 
 

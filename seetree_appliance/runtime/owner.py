@@ -44,13 +44,16 @@ from seetree_appliance.localization.filter import ParticleFilter
 from seetree_appliance.localization.params import DEFAULT_MOTION_NOISE, StartArea
 from seetree_appliance.orchard.model import OrchardMap
 from seetree_appliance.runtime.events import FilterEvent
-from seetree_appliance.runtime.live_odometry import USES_IMU, LiveOdometry
+from seetree_appliance.runtime.live_odometry import USES_IMU, Increment, LiveOdometry
 from seetree_appliance.runtime.status import ApplianceStatus, SensorHealth, StatusHub
 from seetree_appliance.sensors.thread import SampleQueue
 
 logger = logging.getLogger("seetree.runtime")
 
 FRESH_LIMIT_S = {"camera": 1.0, "gnss": 1.5, "imu": 0.5, "wheel": 0.5}
+# A source without data for a frame is bridged by the first of these that has it.
+BRIDGE_ORDER = ("wheel_imu", "gnss", "wheel")
+BRIDGE_NEEDS = {"wheel_imu": ("wheel", "imu"), "gnss": ("gnss", "imu"), "wheel": ("wheel",)}
 # Samples are applied in receipt order, each kind's in its queue order; ties in this kind order.
 SAMPLE_ORDER = {"imu": 0, "wheel": 1, "gnss": 2}
 # With no frame for a while, samples older than this are applied anyway (bounded memory); a
@@ -107,6 +110,11 @@ class FilterOwner:
         self._pending_n = 0
         self._last_frame_number = -1
         self.paused = False  # the display's "stop": frames are not stepped until "resume"
+        self._last_speed_mps = 0.0
+        self._bridging: str | None = None
+        # sources the loop may bridge a stalled one with (their sensors are on)
+        have = set(sensor_queues) | {"camera"}
+        self.bridge_sources = tuple(s for s, needs in BRIDGE_NEEDS.items() if all(n in have for n in needs))
         self.param_overrides: dict[str, float] = {}  # localization.params.TUNABLE_PARAMS set from the display
         self._clock = clock
         self.odometry = LiveOdometry()
@@ -321,14 +329,21 @@ class FilterOwner:
         self.odometry_source = self._source_now(t)
         distance = 0.0
         if self._last_frame_s is not None and t > self._last_frame_s:
-            inc = self.odometry.increment(self.odometry_source, self._last_frame_s, t)
+            dt = t - self._last_frame_s
+            source, inc = self._increment(self._last_frame_s, t)
             if inc is not None:
                 distance = inc.distance_m
-                pf.predict(inc.distance_m, inc.dheading_rad, t - self._last_frame_s,
-                           noise=DEFAULT_MOTION_NOISE[self.odometry_source], noise_scale=inc.noise_scale)
+                pf.predict(inc.distance_m, inc.dheading_rad, dt, noise=DEFAULT_MOTION_NOISE[source],
+                           noise_scale=inc.noise_scale)
+                if source == self.odometry_source and dt > 0:
+                    self._last_speed_mps = inc.distance_m / dt
             else:
-                # No odometry over this interval: widen the cloud (unknown motion).
-                pf.predict(0.0, 0.0, t - self._last_frame_s, noise_scale=3.0)
+                # No source has this interval (a stalled wheel bridge, say): carry on at the last
+                # speed with the IMU's heading change, and widen the cloud for the unknown.
+                dh = self.odometry._imu_dheading(self._last_frame_s, t) if USES_IMU[self.odometry_source] else None
+                distance = self._last_speed_mps * dt
+                pf.predict(distance, dh or 0.0, dt, noise=DEFAULT_MOTION_NOISE[self.odometry_source],
+                           noise_scale=3.0)
         self._last_frame_s = t
         heading = self.odometry.imu_heading_at(t) if USES_IMU[self.odometry_source] else None
         pf.update(obs.xy_m, obs.width_m, obs.is_post, heading)
@@ -345,6 +360,25 @@ class FilterOwner:
         if self.on_update is not None:
             self.on_update(status, self)
         return status
+
+    def _increment(self, t0: float, t1: float):
+        """(source, increment) for [t0, t1]: the chosen source's, else the first other source that
+        has the interval (a stalled source is bridged, not dropped), else (source, None)."""
+        inc = self.odometry.increment(self.odometry_source, t0, t1)
+        if inc is not None:
+            return self.odometry_source, inc
+        for other in BRIDGE_ORDER:
+            if other != self.odometry_source and other in self.bridge_sources:
+                inc = self.odometry.increment(other, t0, t1)
+                if inc is not None:
+                    if self._bridging != other:
+                        logger.warning("odometry %s has no data for this frame: bridging with %s",
+                                       self.odometry_source, other)
+                    self._bridging = other
+                    return other, Increment(inc.distance_m, inc.dheading_rad, max(inc.noise_scale, 2.0))
+        if self._bridging is not None:
+            self._bridging = None
+        return self.odometry_source, None
 
     def _after_update(self, pf: ParticleFilter, obs: Any, distance_m: float) -> None:
         """The lost detector: a kidnapped vehicle re-initialises globally (replay: the recorded events)."""

@@ -227,6 +227,10 @@ def _replay_session(path: Path, name: str, meta: dict[str, str], config_path, ma
     hub = StatusHub()
     owner = _ReplayOwner(orchard_map, filter_factory(orchard_map, cfg), odometry, hub, SampleQueue(1), {},
                          lambda: {}, sup, required_sensors=())
+    from seetree_appliance.runtime.owner import BRIDGE_NEEDS
+
+    # the live loop's bridging sources came from its sensor queues; here from the recorded config
+    owner.bridge_sources = tuple(src for src, needs in BRIDGE_NEEDS.items() if all(n in sensors for n in needs))
     worker = None
     if observations == "auto":
         worker = _perception_worker(cfg, meta, model_path, check_files)

@@ -1,0 +1,42 @@
+"""`seetree selftest faults`: fault injection against the appliance on its simulated devices."""
+
+from __future__ import annotations
+
+import json
+import os
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("selftest", help="self-tests of the appliance on its simulated devices")
+    sub = p.add_subparsers(dest="selftest_what", metavar="WHAT")
+    f = sub.add_parser("faults", help="inject faults into the running appliance and report what it survived",
+                       description="Runs the appliance on the laptop config's long simulated drive and, in turn, "
+                                   "pulls cables, puts garbage on the lines and resets devices; prints for each "
+                                   "scenario whether it survived, kept localization, lost data, and how long it "
+                                   "took to recover (docs/reliability.md).")
+    f.add_argument("--scenario", action="append", help="only this scenario (repeatable); default: all")
+    f.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    f.add_argument("--config", help="an appliance config with simulated devices (default: laptop-soak.toml)")
+    f.add_argument("--json", help="write the results here")
+    f.set_defaults(func=_faults)
+    p.set_defaults(func=lambda a: p.print_help() or 2)
+
+
+def _faults(args) -> int:
+    from seetree_appliance.selftest.faults import SCENARIOS, run_fault_suite
+
+    if args.list:
+        for s in SCENARIOS.values():
+            print(f"  {s.name:15s} {s.what}")
+        return 0
+    results = run_fault_suite(args.scenario, config_path=args.config)
+    out = [r.as_dict() for r in results]
+    if args.json:
+        tmp = args.json + ".tmp"
+        with open(tmp, "w") as fh:
+            json.dump(out, fh, indent=2)
+        os.replace(tmp, args.json)
+    ok = all(r.survived and r.localization_kept and not r.data_lost for r in results)
+    print(f"{sum(r.survived and r.localization_kept and not r.data_lost for r in results)} of {len(results)} "
+          f"scenarios survived with localization kept and nothing lost")
+    return 0 if ok else 1

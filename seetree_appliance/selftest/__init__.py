@@ -1,0 +1,1 @@
+"""Self-tests of the running appliance on its simulated devices (`seetree selftest ...`)."""
