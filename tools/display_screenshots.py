@@ -67,9 +67,20 @@ def main() -> int:
                     wait.until(lambda drv: drv.execute_script(
                         "return document.getElementById('camera').naturalWidth > 0 && "
                         "document.getElementById('map').dataset.state === 'converged'"))
-                else:
+                elif path == "/tuning":  # run the dataset, so that the histograms and the error show
                     wait.until(lambda drv: drv.execute_script("return document.readyState") == "complete")
                     time.sleep(3)  # let the page's first requests render (a screenshot, not a test)
+                    d.execute_script("document.getElementById('run').click()")
+                    wait.until(lambda drv: drv.execute_script(
+                        "return document.getElementById('run-status').dataset.state") == "done")
+                    time.sleep(2)
+                else:  # a small filter test, finished
+                    wait.until(lambda drv: drv.execute_script("return document.readyState") == "complete")
+                    time.sleep(2)
+                    d.execute_script("document.getElementById('start').click()")
+                    wait.until(lambda drv: drv.execute_script(
+                        "return document.getElementById('state').textContent") == "finished")
+                    time.sleep(1)
                 d.set_window_size(size[0], max(size[1], d.execute_script("return document.body.scrollHeight")))
                 target = out / f"{name}.png"
                 d.save_screenshot(str(target))
