@@ -101,8 +101,11 @@ def test_gpsd_reads_the_stream_and_gpspipe_reports_our_position(gpsd, nmea_feed)
                          timeout=20.0, check=False)
     assert out.returncode == 0, out.stderr
     reports = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
-    devices = [r for r in reports if r.get("class") == "DEVICES"]
-    assert devices and devices[0]["devices"][0]["driver"] == "NMEA0183"
+    # gpsd names the driver in its DEVICES list when it has already identified the stream, else
+    # in the DEVICE report it sends once it has (a fresh-clone CI run connected in between).
+    drivers = {d.get("driver") for r in reports if r.get("class") == "DEVICES" for d in r.get("devices", [])}
+    drivers |= {r.get("driver") for r in reports if r.get("class") == "DEVICE"}
+    assert "NMEA0183" in drivers, out.stdout
     tpvs = [r for r in reports if r.get("class") == "TPV" and "lat" in r]
     assert tpvs, out.stdout
     tpv = tpvs[-1]
