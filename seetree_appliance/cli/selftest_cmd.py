@@ -23,11 +23,11 @@ def register(subparsers) -> None:
 
 
 def _faults(args) -> int:
-    from seetree_appliance.selftest.faults import SCENARIOS, run_fault_suite
+    from seetree_appliance.selftest.faults import all_scenarios, run_fault_suite
 
     if args.list:
-        for s in SCENARIOS.values():
-            print(f"  {s.name:15s} {s.what}")
+        for s in all_scenarios().values():
+            print(f"  {s.name:24s} {s.what}")
         return 0
     results = run_fault_suite(args.scenario, config_path=args.config)
     out = [r.as_dict() for r in results]

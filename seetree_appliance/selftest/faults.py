@@ -1,72 +1,63 @@
-"""Fault injection against the running appliance on its simulated devices (issue #8, first part).
+"""Fault injection against the running appliance on its simulated devices (issue #8).
 
     results = run_fault_suite(["camera_unplug", "gnss_garbage"])     # or None: every scenario
     [r.as_dict() for r in results]   # {"scenario", "survived", "localization_kept", "data_lost", "recovery_s", ...}
 
-One appliance (the laptop config on the long serpentine drive, free ports, a temporary
-recording directory) runs through every scenario in turn. Before each, it must be converged
-and within 0.5 m of the simulated truth. Then the fault is injected through the simulated
-device's own controls (the real drivers see a pulled cable, garbage on the line, a reset),
-held for the scenario's duration, and lifted. A scenario is
+The live scenarios (`LiveScenario`, selftest/common.py) share one appliance: the laptop config
+on the long serpentine drive, free ports, a temporary recording directory. Before each, it must
+be converged and within 0.5 m of the simulated truth. Then the fault is injected through the
+simulated device's own controls (the real drivers see a pulled cable, garbage on the line, a
+reset), held for the scenario's duration, and lifted. A scenario is
 
 - **survived** when the process, every sensor thread, the perception worker and the filter
-  loop are alive afterwards and snapshots kept being published;
+  loop are alive afterwards, snapshots kept being published, and the scenario's own verdict
+  found nothing wrong;
 - **localization kept** when no converged estimate during or after the fault was more than
   `SUCCESS_RADIUS_M` from the truth, and it was converged and within it again within
   `RECOVERY_LIMIT_S` of the fault's end;
-- **data lost** when the recorder dropped or failed to write anything meanwhile;
+- **data lost** when the recorder dropped or failed to write anything meanwhile (or, for a
+  scenario that takes the disk away, when anything already written was lost);
 - **recovery_s**: from the fault's end until a second of snapshots (15 in a row) are
   converged within the radius again.
+
+The standalone scenarios (process faults, malformed input files) run after them, each in its
+own process or none, and judge themselves.
 """
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
 import random
-import re
 import shutil
 import tempfile
-import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
 
 from seetree_appliance.errors import SeeTreeError
+from seetree_appliance.selftest.common import (
+    BASELINE_LIMIT_S,
+    CONFIGS,
+    RECOVERY_LIMIT_S,
+    SUCCESS_RADIUS_M,
+    FaultContext,
+    LiveScenario,
+    Scenario,
+    ScenarioResult,
+    StandaloneScenario,
+    Watch,
+    alive,
+    recorder_losses,
+    sim_config_text,
+)
 
-SUCCESS_RADIUS_M = 0.5
-RECOVERY_LIMIT_S = 30.0
-BASELINE_LIMIT_S = 120.0
-GOOD_SNAPSHOTS = 15  # a second of estimates in a row, all converged within the radius
-REPO_CONFIG = Path(__file__).resolve().parents[1] / "data" / "configs" / "laptop-soak.toml"
+__all__ = ["RECOVERY_LIMIT_S", "SCENARIOS", "SUCCESS_RADIUS_M", "ScenarioResult", "all_scenarios", "run_fault_suite"]
 
-
-@dataclass
-class ScenarioResult:
-    scenario: str
-    survived: bool
-    localization_kept: bool
-    data_lost: bool
-    recovery_s: float
-    detail: str = ""
-    worst_error_m: float = 0.0
-
-    def as_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["recovery_s"] = round(self.recovery_s, 2) if math.isfinite(self.recovery_s) else None
-        d["worst_error_m"] = round(self.worst_error_m, 3)
-        return d
-
-
-@dataclass(frozen=True)
-class Scenario:
-    name: str
-    what: str
-    hold_s: float  # how long the fault lasts (0: a one-off event)
-    inject: Callable[[Any], None]  # (rig) -> None
-    lift: Callable[[Any], None] = lambda rig: None
+REPO_CONFIG = CONFIGS / "laptop-soak.toml"
+# The other scenario modules, each with its own SCENARIOS, in the order the summary lists them.
+SCENARIO_MODULES = ("disk_faults", "process_faults", "input_faults", "network_faults")
 
 
 def _garbage(n: int, seed: int) -> bytes:
@@ -74,161 +65,148 @@ def _garbage(n: int, seed: int) -> bytes:
     return bytes(rng.randrange(256) for _ in range(n))
 
 
-def _gnss_bad(rig) -> None:
-    rig.gnss.inject_garbage(_garbage(2048, 1))
+def _gnss_bad(ctx: FaultContext) -> None:
+    ctx.rig.gnss.inject_garbage(_garbage(2048, 1))
     for _ in range(5):
-        rig.gnss.corrupt_next_checksum()
+        ctx.rig.gnss.corrupt_next_checksum()
 
 
+# The device scenarios: cables, lines and resets, through the simulated devices' own controls.
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
-    Scenario("camera_unplug", "the camera's cable out for 10 s, then back in", 10.0,
-             lambda rig: rig.camera.unplug(), lambda rig: rig.camera.replug()),
-    Scenario("gnss_unplug", "the GNSS receiver's cable out for 10 s", 10.0,
-             lambda rig: rig.gnss.unplug(), lambda rig: rig.gnss.replug()),
-    Scenario("gnss_garbage", "2 KiB of random bytes on the GNSS line and five bad checksums", 0.0, _gnss_bad),
-    Scenario("imu_unplug", "the IMU's cable out for 5 s", 5.0,
-             lambda rig: rig.imu.unplug(), lambda rig: rig.imu.replug()),
-    Scenario("imu_reset", "the BNO085 resets itself mid-run", 0.0, lambda rig: rig.imu.reset()),
-    Scenario("wheel_stall", "no wheel odometry for 5 s (250 samples)", 5.0, lambda rig: rig.wheel.unplug(250)),
-    Scenario("wheel_garbage", "malformed and random datagrams on the wheel port", 0.0,
-             lambda rig: [rig.wheel.inject(b) for b in (b"$SEEWO,1,2*00\r\n", b"not a line\r\n", _garbage(300, 2),
-                                                         b"$SEEWO,nan,inf,1*7F\r\n")]),
+    LiveScenario("camera_unplug", "the camera's cable out for 10 s, then back in", 10.0,
+                 lambda c: c.rig.camera.unplug(), lambda c: c.rig.camera.replug(), category="camera"),
+    LiveScenario("gnss_unplug", "the GNSS receiver's cable out for 10 s", 10.0,
+                 lambda c: c.rig.gnss.unplug(), lambda c: c.rig.gnss.replug(), category="gnss"),
+    LiveScenario("gnss_garbage", "2 KiB of random bytes on the GNSS line and five bad checksums", 0.0, _gnss_bad,
+                 category="gnss"),
+    LiveScenario("imu_unplug", "the IMU's cable out for 5 s", 5.0,
+                 lambda c: c.rig.imu.unplug(), lambda c: c.rig.imu.replug(), category="imu"),
+    LiveScenario("imu_reset", "the BNO085 resets itself mid-run", 0.0, lambda c: c.rig.imu.reset(), category="imu"),
+    LiveScenario("wheel_stall", "no wheel odometry for 5 s (250 samples)", 5.0, lambda c: c.rig.wheel.unplug(250),
+                 category="wheel"),
+    LiveScenario("wheel_garbage", "malformed and random datagrams on the wheel port", 0.0,
+                 lambda c: [c.rig.wheel.inject(b) for b in (b"$SEEWO,1,2*00\r\n", b"not a line\r\n",
+                                                             _garbage(300, 2), b"$SEEWO,nan,inf,1*7F\r\n")],
+                 category="wheel"),
 )}
 
 
-def _config_text(base: Path, tmp: Path) -> str:
-    text = base.read_text()
-    root = base.resolve().parents[3]  # the repository: data/configs -> seetree_appliance -> repo
-    text = re.sub(r"(?m)^port = \d+", "port = 0", text)
-    text = re.sub(r'(?m)^directory = "out/[^"]*"', lambda m: f'directory = "{tmp}/{Path(m.group(0)[13:-1]).name}"',
-                  text)
-    text = re.sub(r'(?m)^path = "out/[^"]*"', f'path = "{tmp}/checkpoint.json"', text)
-    text = text.replace('path = "maps/', f'path = "{root}/maps/').replace('model = "models/', f'model = "{root}/models/')
-    return text
+def all_scenarios() -> dict[str, Scenario]:
+    """Every scenario, the device ones first, then each module's in SCENARIO_MODULES order."""
+    out: dict[str, Scenario] = dict(SCENARIOS)
+    for name in SCENARIO_MODULES:
+        try:
+            module = importlib.import_module(f"seetree_appliance.selftest.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"seetree_appliance.selftest.{name}":
+                raise
+            continue
+        for key, sc in module.SCENARIOS.items():
+            if key in out:
+                raise RuntimeError(f"fault scenario {key!r} is defined twice")
+            out[key] = sc
+    return out
 
 
-class _Watch:
-    """Every snapshot's error against the simulated truth, from the hub."""
-
-    def __init__(self, app) -> None:
-        self.app = app
-        self.lock = threading.Lock()
-        self.rows: list[tuple[float, int, bool, float | None]] = []  # (t, seq, converged, error)
-        self.unsubscribe = app.hub.subscribe(self._on)
-
-    def _on(self, s) -> None:
-        now = time.monotonic()
-        err = None
-        if s.x_m is not None:
-            truth = self.app.truth_xy_at(now)
-            if truth is not None:
-                err = math.hypot(s.x_m - truth[0], s.y_m - truth[1])
-        with self.lock:
-            self.rows.append((now, s.seq, bool(s.converged), err))
-            if len(self.rows) > 20000:
-                del self.rows[:10000]
-
-    def since(self, t0: float) -> list[tuple[float, int, bool, float | None]]:
-        with self.lock:
-            return [r for r in self.rows if r[0] >= t0]
-
-    def good_after(self, t_s: float, n: int) -> bool:
-        """The last `n` snapshots published after `t_s` all converged within the radius."""
-        with self.lock:
-            rows = [r for r in self.rows[-n:] if r[0] >= t_s]
-        return len(rows) >= n and all(conv and e is not None and e <= SUCCESS_RADIUS_M for _, _, conv, e in rows)
-
-    def wait_good(self, limit_s: float, stop: threading.Event, n: int = GOOD_SNAPSHOTS) -> float | None:
-        """Seconds until `n` snapshots in a row published from now on are converged within the
-        radius (checked on every snapshot), None after `limit_s`."""
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < limit_s and not stop.is_set():
-            if self.good_after(t0, n):
-                return time.monotonic() - t0
-            latest = self.app.hub.latest()
-            self.app.hub.wait_newer(latest.seq if latest else -1, timeout_s=0.5)
-        return None
-
-
-def _alive(app) -> tuple[bool, str]:
-    problems = []
-    if app.owner.error is not None or not app.owner.alive:
-        problems.append(f"filter loop {'failed: ' + str(app.owner.error) if app.owner.error else 'stopped'}")
-    if not app.perception.alive:
-        problems.append("perception worker stopped")
-    for name, t in app.threads.items():
-        if not t.alive:
-            problems.append(f"sensor thread {name} stopped")
-    return not problems, "; ".join(problems)
+def _run_live(ctx: FaultContext, sc: LiveScenario) -> ScenarioResult:
+    app, watch, stop = ctx.app, ctx.watch, ctx.stop
+    settle = watch.wait_good(BASELINE_LIMIT_S, stop)
+    if settle is None:
+        ctx.emit(f"{sc.name}: no baseline (not converged within {SUCCESS_RADIUS_M} m)")
+        return ScenarioResult(sc.name, alive(app)[0], False, False, math.inf,
+                              "not localized before the fault (baseline)")
+    ctx.state = {}
+    drops0, errors0 = recorder_losses(app)
+    seq0 = app.hub.latest().seq
+    t_fault = time.monotonic()
+    ctx.emit(f"{sc.name}: {sc.what}")
+    problems: list[str] = []
+    try:
+        sc.inject(ctx)
+        if sc.hold_s > 0:
+            stop.wait(sc.hold_s)  # the fault's duration (what is being tested), not synchronisation
+    finally:
+        sc.lift(ctx)
+    t_end = time.monotonic()
+    recovery = watch.wait_good(RECOVERY_LIMIT_S, stop)
+    rows = watch.since(t_fault)
+    errors = [e for _, _, conv, e in rows if conv and e is not None]
+    worst = max(errors) if errors else 0.0
+    ok, why = alive(app)
+    if why:
+        problems.append(why)
+    if app.hub.latest().seq <= seq0:
+        problems.append("no snapshot published after the fault")
+    own = sc.verdict(ctx)
+    if own:
+        problems.append(own)
+    drops1, errors1 = recorder_losses(app)
+    if "data_lost" in ctx.state:  # the scenario took the disk away: it judges what was lost
+        lost = bool(ctx.state["data_lost"])
+    else:
+        lost = drops1 > drops0 or errors1 > errors0
+    left = any(conv and e is not None and e > SUCCESS_RADIUS_M for _, _, conv, e in rows)
+    kept = recovery is not None and not left
+    res = ScenarioResult(sc.name, not problems, kept, lost, recovery if recovery is not None else math.inf,
+                         "; ".join(problems + ([ctx.state["note"]] if ctx.state.get("note") else [])), worst)
+    ctx.emit(f"  survived {res.survived}, localization kept {res.localization_kept}, data lost {res.data_lost}, "
+             f"recovery {res.as_dict()['recovery_s']} s, worst converged error {worst:.2f} m"
+             f"{'  (' + res.detail + ')' if res.detail else ''}  [fault {t_end - t_fault:.1f} s]")
+    return res
 
 
-def _recorder_losses(app) -> tuple[int, int]:
-    if app.recorder is None:
-        return 0, 0
-    st = app.recorder.stats()
-    return int(st["drops"]), int(st["errors"])
+def _run_standalone(ctx: FaultContext, sc: StandaloneScenario) -> ScenarioResult:
+    ctx.emit(f"{sc.name}: {sc.what}")
+    ctx.state = {}
+    try:
+        res = sc.run(ctx)
+    except Exception as exc:  # a scenario's own failure is a result, not the end of the suite
+        res = ScenarioResult(sc.name, False, False, False, math.inf, f"the scenario failed: {exc!r}")
+    ctx.emit(f"  survived {res.survived}, localization kept {res.localization_kept}, data lost {res.data_lost}, "
+             f"recovery {res.as_dict()['recovery_s']} s{'  (' + res.detail + ')' if res.detail else ''}")
+    return res
 
 
 def run_fault_suite(names: list[str] | None = None, *, config_path: str | Path | None = None,
                     emit: Callable[[str], None] = print) -> list[ScenarioResult]:
+    """Runs the named scenarios (default: all) and returns their results in registry order:
+    the live ones in one appliance, then the standalone ones."""
     from seetree_appliance.runtime.app import Appliance
 
-    names = list(SCENARIOS) if not names else list(names)
-    unknown = [n for n in names if n not in SCENARIOS]
+    registry = all_scenarios()
+    names = list(registry) if not names else list(names)
+    unknown = [n for n in names if n not in registry]
     if unknown:
-        raise SeeTreeError(f"unknown fault scenario(s) {', '.join(unknown)}; choose from {', '.join(SCENARIOS)}")
+        raise SeeTreeError(f"unknown fault scenario(s) {', '.join(unknown)}; choose from {', '.join(registry)}")
     base = Path(config_path) if config_path else REPO_CONFIG
     tmp = Path(tempfile.mkdtemp(prefix="seetree-faults-"))
-    cfg = tmp / "seetree.toml"
-    cfg.write_text(_config_text(base, tmp))
-    app = Appliance.from_config_file(str(cfg))
-    if app.rig is None:
-        raise SeeTreeError(f"{base}: the fault suite needs simulated devices (source = \"sim\")")
-    stop = threading.Event()
-    results: list[ScenarioResult] = []
-    watch = _Watch(app)
-    app.start()
+    ctx = FaultContext(tmp=tmp, emit=emit)
+    results: dict[str, ScenarioResult] = {}
+    live = [registry[n] for n in names if isinstance(registry[n], LiveScenario)]
+    standalone = [registry[n] for n in names if isinstance(registry[n], StandaloneScenario)]
     try:
-        for name in names:
-            sc = SCENARIOS[name]
-            settle = watch.wait_good(BASELINE_LIMIT_S, stop)
-            if settle is None:
-                results.append(ScenarioResult(name, _alive(app)[0], False, False, math.inf,
-                                              "not localized before the fault (baseline)"))
-                emit(f"{name}: no baseline (not converged within {SUCCESS_RADIUS_M} m)")
-                continue
-            drops0, errors0 = _recorder_losses(app)
-            seq0 = app.hub.latest().seq
-            t_fault = time.monotonic()
-            emit(f"{name}: {sc.what}")
-            sc.inject(app.rig)
-            if sc.hold_s > 0:
-                stop.wait(sc.hold_s)  # the fault's duration (what is being tested), not synchronisation
-            sc.lift(app.rig)
-            t_end = time.monotonic()
-            recovery = watch.wait_good(RECOVERY_LIMIT_S, stop)
-            rows = watch.since(t_fault)
-            errors = [e for _, _, conv, e in rows if conv and e is not None]
-            worst = max(errors) if errors else 0.0
-            ok, why = _alive(app)
-            published = app.hub.latest().seq > seq0
-            drops1, errors1 = _recorder_losses(app)
-            left = any(conv and e is not None and e > SUCCESS_RADIUS_M for _, _, conv, e in rows)
-            kept = recovery is not None and not left
-            rec_s = recovery if recovery is not None else math.inf
-            detail = why or ("" if published else "no snapshot published after the fault")
-            res = ScenarioResult(name, ok and published, kept, drops1 > drops0 or errors1 > errors0, rec_s, detail,
-                                 worst)
-            results.append(res)
-            emit(f"  survived {res.survived}, localization kept {res.localization_kept}, data lost {res.data_lost}, "
-                 f"recovery {res.as_dict()['recovery_s']} s, worst converged error {worst:.2f} m"
-                 f"{'  (' + detail + ')' if detail else ''}  [fault {t_end - t_fault:.1f} s]")
+        if live:
+            cfg = tmp / "seetree.toml"
+            cfg.write_text(sim_config_text(base, tmp))
+            app = Appliance.from_config_file(str(cfg))
+            if app.rig is None:
+                raise SeeTreeError(f"{base}: the fault suite needs simulated devices (source = \"sim\")")
+            ctx.app, ctx.watch = app, Watch(app)
+            app.start()
+            try:
+                for sc in live:
+                    results[sc.name] = _run_live(ctx, sc)
+            finally:
+                ctx.stop.set()
+                ctx.watch.unsubscribe()
+                app.stop()
+                ctx.app, ctx.watch = None, None
+                ctx.stop.clear()
+        for sc in standalone:
+            results[sc.name] = _run_standalone(ctx, sc)
     finally:
-        stop.set()
-        watch.unsubscribe()
-        app.stop()
         if os.environ.get("SEETREE_KEEP_FAULT_DIR") is None:  # set it to look at the recording and logs
             shutil.rmtree(tmp, ignore_errors=True)
         else:
             emit(f"kept {tmp}")
-    return results
+    return [results[n] for n in names]
