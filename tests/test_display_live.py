@@ -15,22 +15,15 @@ import pytest
 from browser import chrome  # noqa: F401  (the fixture)
 
 from seetree_appliance.runtime.app import Appliance
+from seetree_appliance.sim.runnable_config import CONFIGS, runnable_config_text
 
 REPO = Path(__file__).resolve().parents[1]
 TOKEN = "test-token-6"
 
 
 def _config(tmp: Path) -> Path:
-    text = (REPO / "seetree_appliance/data/configs/laptop-sim.toml").read_text()
-    text = text.replace('path = "maps/demo_orchard.geojson"', f'path = "{REPO / "maps/demo_orchard.geojson"}"')
-    text = text.replace('model = "models/trunks.onnx"', f'model = "{REPO / "models/trunks.onnx"}"')
-    text = text.replace('directory = "out/recordings"', f'directory = "{tmp / "recordings"}"')
-    text = text.replace('directory = "out/logs"', f'directory = "{tmp / "logs"}"')
-    text = text.replace('path = "out/pose-checkpoint.json"', f'path = "{tmp / "checkpoint.json"}"')
-    text = text.replace("port = 10110", "port = 0").replace("port = 8080", "port = 0")
-    text += f'\n[display]\ntoken = "{TOKEN}"\n'
     path = tmp / "seetree.toml"
-    path.write_text(text)
+    path.write_text(runnable_config_text(CONFIGS / "laptop-sim.toml", tmp, extra=f'[display]\ntoken = "{TOKEN}"\n'))
     return path
 
 

@@ -25,6 +25,7 @@ from seetree_appliance.runtime.replay import replay_recording
 from seetree_appliance.runtime.status import StatusHub
 from seetree_appliance.sensors.samples import Orientation, WheelOdometry
 from seetree_appliance.sensors.thread import SampleQueue
+from seetree_appliance.sim.runnable_config import CONFIGS, runnable_config_text
 
 REPO = Path(__file__).resolve().parents[1]
 RUN_S = 14.0
@@ -32,18 +33,8 @@ FRAME_STRIDE = 2
 
 
 def _config_text(tmp: Path, map_path: Path, **replace: str) -> str:
-    text = (REPO / "seetree_appliance/data/configs/laptop-sim.toml").read_text()
-    text = text.replace('path = "maps/demo_orchard.geojson"', f'path = "{map_path}"')
-    text = text.replace('model = "models/trunks.onnx"', f'model = "{REPO / "models/trunks.onnx"}"')
-    text = text.replace('directory = "out/recordings"', f'directory = "{tmp / "recordings"}"')
-    text = text.replace("frame_stride = 5", f"frame_stride = {FRAME_STRIDE}")
-    text = text.replace('directory = "out/logs"', f'directory = "{tmp / "logs"}"')
-    text = text.replace('path = "out/pose-checkpoint.json"', f'path = "{tmp / "checkpoint.json"}"')
-    text = text.replace("port = 10110", "port = 0").replace("port = 8080", "port = 0")
-    for old, new in replace.items():
-        assert old in text
-        text = text.replace(old, new)
-    return text
+    return runnable_config_text(CONFIGS / "laptop-sim.toml", tmp, map_path=map_path,
+                                replace={"frame_stride = 5": f"frame_stride = {FRAME_STRIDE}", **replace})
 
 
 @pytest.fixture(scope="module")

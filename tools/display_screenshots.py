@@ -10,7 +10,6 @@ and saves one PNG per page (tablet size, 1280x800, and the live view at phone si
 from __future__ import annotations
 
 import argparse
-import re
 import shutil
 import sys
 import tempfile
@@ -29,6 +28,7 @@ def main() -> int:
 
     from seetree_appliance.cli import main as seetree
     from seetree_appliance.runtime.app import Appliance
+    from seetree_appliance.sim.runnable_config import runnable_config_text
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(REPO / "docs/images"))
@@ -39,11 +39,7 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="seetree-shots-"))
     dataset = tmp / "dataset"
     seetree(["sim", "dataset", "--out", str(dataset), "--images", "8", "--seed", "11"])
-    text = Path(args.config).read_text()
-    text = re.sub(r"(?m)^port = \d+", "port = 0", text)
-    text = re.sub(r'(?m)^directory = "out/', f'directory = "{tmp}/', text)
-    text = re.sub(r'(?m)^path = "out/', f'path = "{tmp}/', text)
-    text = text.replace('path = "maps/', f'path = "{REPO}/maps/').replace('model = "models/', f'model = "{REPO}/models/')
+    text = runnable_config_text(args.config, tmp)
     text += f'\n[display]\ntoken = "screenshot"\ntuning_dataset = "{dataset}"\n'
     cfg = tmp / "seetree.toml"
     cfg.write_text(text)

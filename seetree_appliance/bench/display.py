@@ -20,6 +20,7 @@ from typing import Any, Callable
 import numpy as np
 
 from seetree_appliance.errors import SeeTreeError
+from seetree_appliance.sim.runnable_config import runnable_config_text
 
 
 def _chrome():
@@ -46,13 +47,8 @@ def run_display_bench(config_path: str, clients: int = 5, watch_s: float = 20.0,
 
     from seetree_appliance.runtime.app import Appliance
 
-    text = Path(config_path).read_text()
     tmp = Path(tempfile.mkdtemp(prefix="seetree-bench-display-"))
-    import re
-
-    text = re.sub(r"(?m)^port = \d+", "port = 0", text)
-    text = re.sub(r'(?m)^directory = "out/', f'directory = "{tmp}/', text)
-    text = re.sub(r'(?m)^path = "out/', f'path = "{tmp}/', text)
+    text = runnable_config_text(config_path, tmp)
     cfg = tmp / "seetree.toml"
     cfg.write_text(text)
     app = Appliance.from_config_file(str(cfg))

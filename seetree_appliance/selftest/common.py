@@ -15,7 +15,6 @@ Two kinds of scenario:
 from __future__ import annotations
 
 import math
-import re
 import threading
 import time
 from collections.abc import Callable
@@ -23,12 +22,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+# The scenarios build their configs with this: free ports, outputs under the temporary directory.
+from seetree_appliance.sim.runnable_config import CONFIGS, REPO_ROOT  # noqa: F401
+from seetree_appliance.sim.runnable_config import runnable_config_text as sim_config_text  # noqa: F401
+
 SUCCESS_RADIUS_M = 0.5
 RECOVERY_LIMIT_S = 30.0
 BASELINE_LIMIT_S = 120.0
 GOOD_SNAPSHOTS = 15  # a second of estimates in a row, all converged within the radius
-REPO_ROOT = Path(__file__).resolve().parents[2]
-CONFIGS = Path(__file__).resolve().parents[1] / "data" / "configs"
 
 
 @dataclass
@@ -94,24 +95,6 @@ class StandaloneScenario:
 
 
 Scenario = LiveScenario | StandaloneScenario
-
-
-def sim_config_text(base: Path | str | None = None, tmp: Path | str = ".", *, ports_free: bool = True,
-                    extra: str = "") -> str:
-    """A bundled appliance config made runnable from anywhere: free ports (0), the recording,
-    logs and checkpoint under `tmp`, the map and model by absolute path, and `extra` TOML
-    appended (a section the base does not have) ."""
-    base = Path(base) if base else CONFIGS / "laptop-soak.toml"
-    tmp = Path(tmp)
-    text = base.read_text()
-    if ports_free:
-        text = re.sub(r"(?m)^port = \d+", "port = 0", text)
-    text = re.sub(r'(?m)^directory = "out/[^"]*"',
-                  lambda m: f'directory = "{tmp / Path(m.group(0)[13:-1]).name}"', text)
-    text = re.sub(r'(?m)^path = "out/[^"]*"', f'path = "{tmp / "checkpoint.json"}"', text)
-    text = text.replace('path = "maps/', f'path = "{REPO_ROOT}/maps/')
-    text = text.replace('model = "models/', f'model = "{REPO_ROOT}/models/')
-    return text + ("\n" + extra if extra else "")
 
 
 class Watch:
