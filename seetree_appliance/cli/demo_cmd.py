@@ -5,6 +5,8 @@ The run itself is `seetree_appliance.demo.run_demo`; see its docstring for the d
 
 from __future__ import annotations
 
+from seetree_appliance.fileio import write_json_file
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -33,7 +35,6 @@ def register(subparsers) -> None:
 
 
 def _demo(args) -> int:
-    import json
     import os
 
     from seetree_appliance.demo import DemoOptions, run_demo
@@ -44,9 +45,6 @@ def _demo(args) -> int:
     summary = run_demo(opts, emit=lambda line: print(line, flush=True))
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump(summary, fh, indent=2)
-        os.replace(tmp, args.json)
+        write_json_file(args.json, summary, what="the demo summary")
         print(f"wrote {args.json}")
     return 0

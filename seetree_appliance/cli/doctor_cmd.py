@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import json
-import os
+from seetree_appliance.fileio import write_json_file
 
 DEFAULT_MAP = "maps/demo_orchard.geojson"
 
@@ -32,7 +31,11 @@ def _doctor(args) -> int:
     from tqdm import tqdm
 
     from seetree_appliance.errors import SeeTreeError
-    from seetree_appliance.sensors.doctor import default_sources, format_reports, run_doctor
+    from seetree_appliance.sensors.doctor import (
+        default_sources,
+        format_reports,
+        run_doctor,
+    )
 
     if not 0.5 <= args.seconds <= 600:
         raise SeeTreeError(f"--seconds must be within 0.5..600 (got {args.seconds})")
@@ -60,9 +63,6 @@ def _doctor(args) -> int:
     print(("simulated devices (--sim): " if args.sim else "") + f"{args.seconds:.0f} s per device\n")
     print(format_reports(reports))
     if args.json:
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump([r.as_dict() for r in reports], fh, indent=2)
-        os.replace(tmp, args.json)
+        write_json_file(args.json, [r.as_dict() for r in reports], what="the doctor's report")
         print(f"\nwrote {args.json}")
     return 0 if all(r.ok for r in reports) else 1

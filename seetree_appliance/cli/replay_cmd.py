@@ -3,8 +3,7 @@
 
 from __future__ import annotations
 
-import json
-import os
+from seetree_appliance.fileio import write_json_file
 
 
 def register(subparsers) -> None:
@@ -53,11 +52,8 @@ def _run(args) -> int:
               f"{r.mismatches} differ{'; first: ' + r.first_mismatch if r.first_mismatch else ''}")
         print(f"  filter events {r.events}; frames without a recorded estimate {r.frames_without_estimate}")
     if args.json:
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump({"recording": args.recording, "sessions": [r.as_dict() for r in reports],
-                       "reproduced": all(r.reproduced for r in reports)}, fh, indent=2)
-        os.replace(tmp, args.json)
+        write_json_file(args.json, {"recording": args.recording, "sessions": [r.as_dict() for r in reports],
+                                    "reproduced": all(r.reproduced for r in reports)}, what="the replay report")
     return 0 if all(r.reproduced for r in reports) else 1
 
 
@@ -83,6 +79,5 @@ def _soak(args) -> int:
     if args.plot:
         print(f"wrote {plot_soak(report, args.plot)}")
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(summary, fh, indent=2)
+        write_json_file(args.json, summary, what="the soak report")
     return 0

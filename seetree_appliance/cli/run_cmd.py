@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import json
-import os
+from seetree_appliance.fileio import write_json_file
 
 
 def register(subparsers) -> None:
@@ -49,8 +48,5 @@ def _run(args) -> int:
     for key, value in summary.items():
         print(f"  {key}: {value}")
     if args.summary_json:
-        tmp = args.summary_json + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump(summary, fh, indent=2)
-        os.replace(tmp, args.summary_json)
+        write_json_file(args.summary_json, summary, what="the run summary")
     return 0

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import json
-import os
+from seetree_appliance.fileio import write_json_file
 
 
 def register(subparsers) -> None:
@@ -32,10 +31,7 @@ def _faults(args) -> int:
     results = run_fault_suite(args.scenario, config_path=args.config)
     out = [r.as_dict() for r in results]
     if args.json:
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump(out, fh, indent=2)
-        os.replace(tmp, args.json)
+        write_json_file(args.json, out, what="the fault results")
     ok = all(r.survived and r.localization_kept and not r.data_lost for r in results)
     print(f"{sum(r.survived and r.localization_kept and not r.data_lost for r in results)} of {len(results)} "
           f"scenarios survived with localization kept and nothing lost")

@@ -25,8 +25,6 @@ import logging
 import math
 import os
 import re
-import stat
-import tempfile
 import threading
 import time
 from collections import OrderedDict
@@ -39,7 +37,14 @@ import numpy as np
 
 from seetree_appliance import tomlschema
 from seetree_appliance.errors import ConfigError, SeeTreeError
-from seetree_appliance.outputs.status_http import HttpError, Request, Response, StatusHttpServer, json_response
+from seetree_appliance.fileio import atomic_write_bytes
+from seetree_appliance.outputs.status_http import (
+    HttpError,
+    Request,
+    Response,
+    StatusHttpServer,
+    json_response,
+)
 
 if TYPE_CHECKING:
     from seetree_appliance.perception.width.params import WidthPipelineParams
@@ -290,32 +295,9 @@ def replace_table(text: str, name: str, block: str) -> str:
 
 
 def write_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write `data` to `path` atomically: a temporary file beside it, fsync, rename, fsync the
-    folder. A symbolic link is followed (the file it names is replaced); the mode is kept."""
-    target = Path(os.path.realpath(path))
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        if target.exists():
-            os.chmod(tmp, stat.S_IMODE(target.stat().st_mode))
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    try:
-        dir_fd = os.open(target.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError:
-        pass
+    """Write `data` to `path` atomically (fileio.atomic_write_bytes): a symbolic link is followed
+    (the file it names is replaced) and the mode is kept."""
+    atomic_write_bytes(path, data)
 
 
 def save_section(config_path: str | os.PathLike, section: WidthPipelineConfig, note: str = "") -> str:

@@ -10,15 +10,23 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 
 from seetree_appliance.errors import MapError
+from seetree_appliance.fileio import atomic_write_bytes
 from seetree_appliance.orchard.frames import MapFrame
 from seetree_appliance.orchard.model import MapObject, OrchardMap
 from seetree_appliance.orchard.validate import (
-    FieldProblem, Located, check_whole_map, more_problems_note, require_bool, require_int,
-    require_kind, require_lon_lat, require_width_m)
+    FieldProblem,
+    Located,
+    check_whole_map,
+    more_problems_note,
+    require_bool,
+    require_int,
+    require_kind,
+    require_lon_lat,
+    require_width_m,
+)
 
 # Properties with a meaning; anything else on a feature is kept in MapObject.extra.
 KNOWN_PROPERTIES = ("id", "kind", "row", "width_m", "ground_truth_width_m", "test_tree")
@@ -53,46 +61,21 @@ def map_to_geojson(orchard_map: OrchardMap) -> dict:
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write via a temp file in the same directory, fsync, then rename over `path`.
-
-    A crash or full disk leaves either the old file or the new one, never half a map.
-    """
+    """Write via a temp file in the same directory, fsync, then rename over `path`
+    (fileio.atomic_write_bytes). A crash or full disk leaves either the old file or the new one,
+    never half a map. A new map is rw-r--r--: it is a shared document."""
     path = Path(path)
     directory = path.parent if str(path.parent) else Path(".")
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
     except OSError as exc:
         raise MapError(str(path), f"cannot write: {exc.strerror or exc}",
                        hint="Check the directory exists and is writable.") from None
     try:
-        # mkstemp makes the file private (0600); a map is a shared document, so keep the
-        # mode of the file being replaced, or rw-r--r-- for a new one.
-        try:
-            mode = os.stat(path).st_mode & 0o777
-        except OSError:
-            mode = 0o644
-        os.chmod(tmp_name, mode)
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
+        atomic_write_bytes(path, text.encode("utf-8"))
     except OSError as exc:
-        try:
-            os.unlink(tmp_name)
-        except OSError:
-            pass
         raise MapError(str(path), f"cannot write: {exc.strerror or exc}",
                        hint="Check the disk has space and the directory is writable.") from None
-    try:  # Make the rename itself durable; not every filesystem allows fsync on a directory.
-        dir_fd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError:
-        pass
 
 
 def save_map(orchard_map: OrchardMap, path: str | os.PathLike) -> None:
