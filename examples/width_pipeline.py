@@ -166,20 +166,11 @@ class Picture:
 
 def operation_pictures(result, frame: Frame) -> list[Picture]:
     """The tuning page's pictures (perception/width/visualize.py) with its explanations."""
-    from seetree_appliance.display.tuning import OPERATION_BY_NAME
-    from seetree_appliance.perception.width.visualize import visualize_all
+    from seetree_appliance.perception.width.visualize import OPERATION_TEXT, step_summary, visualize_all
 
     images = visualize_all(result, frame.rgb, frame.depth_mm)
-    out = []
-    for step in result.steps:
-        op, s = OPERATION_BY_NAME[step.name], step.stats
-        if not s.called:
-            summary = "switched off" if not s.included else "not called: no instances left"
-        else:
-            summary = f"{s.instances_in} -> {s.instances_out} instances, {1000 * s.seconds:.2f} ms"
-            summary += "".join(f"; removed {r.index} ({r.class_name}): {r.reason}" for r in s.removed)
-        out.append(Picture(step.name, op.title, op.explanation, images[step.name], summary))
-    return out
+    return [Picture(step.name, OPERATION_TEXT[step.name].title, OPERATION_TEXT[step.name].explanation,
+                    images[step.name], step_summary(step.stats)) for step in result.steps]
 
 
 def save_pictures(pictures: list[Picture], frame: Frame, out_dir: Path) -> list[Path]:

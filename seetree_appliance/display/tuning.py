@@ -45,6 +45,7 @@ from seetree_appliance.outputs.status_http import (
     StatusHttpServer,
     json_response,
 )
+from seetree_appliance.perception.width.visualize import OPERATION_TEXT
 
 if TYPE_CHECKING:
     from seetree_appliance.perception.width.params import WidthPipelineParams
@@ -159,53 +160,32 @@ _SCHEMA = tomlschema.Schema(_Root, {SECTION: WidthPipelineConfig})
 class TunableOperation:
     name: str  # the pipeline step (pipeline.OPERATION_NAMES)
     attr: str  # its WidthPipelineParams attribute; config keys are <attr>_<param>
-    title: str
     optional: bool
-    explanation: str
     params: tuple[tuple[str, float], ...]  # (parameter, step of the page's control)
 
+    @property
+    def title(self) -> str:
+        return OPERATION_TEXT[self.name].title
 
+    @property
+    def explanation(self) -> str:
+        return OPERATION_TEXT[self.name].explanation
+
+
+# The titles and explanations are perception/width/visualize.py's OPERATION_TEXT.
 OPERATIONS: tuple[TunableOperation, ...] = (
-    TunableOperation("segmentation", "segmentation", "1. Segmentation", False,
-                     "The ONNX segmenter finds trunks and posts; detections scoring below min_score are dropped. "
-                     "Kept masks are tinted by class (trunk blue, post red) with their score; dropped ones are "
-                     "crossed out in yellow with the reason.", (("min_score", 0.02),)),
-    TunableOperation("class_filter", "class_filter", "2. Class filter", False,
-                     "Keeps only the classes in keep_classes; anything else the model reports is dropped. "
-                     "Labels show the model's class id.", (("keep_classes", 0),)),
-    TunableOperation("largest_segment", "largest_segment", "3. Largest segment", False,
-                     "Each mask keeps its largest connected piece (4- or 8-connected pixels); the pieces cut "
-                     "off are drawn orange and the label counts the parts.", (("connectivity", 0),)),
-    TunableOperation("overlap_filter", "overlap_filter", "4. Overlap filter", True,
-                     "Where two masks overlap by more than max_iou (intersection over union; the same object "
-                     "seen as trunk and post), the lower-scoring one is dropped. 3/7 makes the original's "
-                     "decisions at its 0.3 overlap.", (("max_iou", 0.01),)),
-    TunableOperation("depth_percentile", "depth", "5. Depth", False,
-                     "Depth of each mask: the given percentile of its valid depth pixels between the top and "
-                     "bottom ignore bands (darkened, over the colourised depth: red near, blue far); a mask with "
-                     "fewer than min_points valid pixels is dropped.",
-                     (("top_ignore_fraction", 0.02), ("bottom_ignore_fraction", 0.02), ("min_points", 50),
-                      ("percentile", 1))),
-    TunableOperation("depth_filter", "depth_filter", "6. Depth filter", True,
-                     "Keeps objects nearer than max_depth_m: the adjacent row only (the next one is about "
-                     "3 m away).", (("max_depth_m", 0.05),)),
-    TunableOperation("edge_filter", "edge_filter", "7. Edge filter", True,
-                     "Drops objects cut by the left or right border: more than max_fraction_in_edge of the "
-                     "mask in the edge zones (edge_fraction of the width on each side, lightened).",
-                     (("edge_fraction", 0.01), ("max_fraction_in_edge", 0.02))),
-    TunableOperation("position_filter", "position_filter", "8. Position filter", True,
-                     "The mask must reach below the cyan line (bottom_fraction of the height from the bottom) "
-                     "and start above the magenta line (top_fraction from the top): drops stubs low in the "
-                     "frame and objects too high in it.", (("bottom_fraction", 0.01), ("top_fraction", 0.01))),
-    TunableOperation("width", "width", "9. Width", False,
-                     "Per row, the mask's left and right edges (yellow) and centre line (green); row widths are "
-                     "corrected for the lean measured over segment_length_rows rows and the given percentile "
-                     "is the width (magenta: the row nearest it). A mask needs min_rows measurable rows.",
-                     (("segment_length_rows", 1), ("percentile", 1), ("min_rows", 1),
-                      ("cylinder_axis_offset", 0), ("full_confidence_rows", 5))),
-    TunableOperation("width_correction", "width_correction", "10. Width correction", True,
-                     "width' = scale * width + slope * |u - cx| + intercept. Red: each object's x; dashed: the "
-                     "principal point's column. The defaults change nothing.",
+    TunableOperation("segmentation", "segmentation", False, (("min_score", 0.02),)),
+    TunableOperation("class_filter", "class_filter", False, (("keep_classes", 0),)),
+    TunableOperation("largest_segment", "largest_segment", False, (("connectivity", 0),)),
+    TunableOperation("overlap_filter", "overlap_filter", True, (("max_iou", 0.01),)),
+    TunableOperation("depth_percentile", "depth", False, (("top_ignore_fraction", 0.02), ("bottom_ignore_fraction", 0.02),
+                                                          ("min_points", 50), ("percentile", 1))),
+    TunableOperation("depth_filter", "depth_filter", True, (("max_depth_m", 0.05),)),
+    TunableOperation("edge_filter", "edge_filter", True, (("edge_fraction", 0.01), ("max_fraction_in_edge", 0.02))),
+    TunableOperation("position_filter", "position_filter", True, (("bottom_fraction", 0.01), ("top_fraction", 0.01))),
+    TunableOperation("width", "width", False, (("segment_length_rows", 1), ("percentile", 1), ("min_rows", 1),
+                                               ("cylinder_axis_offset", 0), ("full_confidence_rows", 5))),
+    TunableOperation("width_correction", "width_correction", True,
                      (("scale", 0.005), ("slope_m_per_px", 0.000001), ("intercept_m", 0.0005))),
 )
 OPERATION_BY_NAME = {op.name: op for op in OPERATIONS}

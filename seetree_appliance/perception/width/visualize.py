@@ -11,6 +11,7 @@ cv2 on copies; nothing here changes the result or the frame.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -231,3 +232,66 @@ def visualize_step(result: FrameResult, name: str, rgb: np.ndarray, depth: np.nd
 
 def visualize_all(result: FrameResult, rgb: np.ndarray, depth: np.ndarray) -> dict[str, np.ndarray]:
     return {s.name: visualize_step(result, s.name, rgb, depth) for s in result.steps}
+
+
+# -- what each operation does, in words (the tuning page and the worked example show these) --------------
+@dataclass(frozen=True)
+class OperationText:
+    title: str  # "1. Segmentation", ...
+    explanation: str  # what the operation does and what its picture shows
+
+
+OPERATION_TEXT: dict[str, OperationText] = {
+    "segmentation": OperationText(
+        "1. Segmentation",
+        "The ONNX segmenter finds trunks and posts; detections scoring below min_score are dropped. Kept "
+        "masks are tinted by class (trunk blue, post red) with their score; dropped ones are crossed out "
+        "in yellow with the reason."),
+    "class_filter": OperationText(
+        "2. Class filter",
+        "Keeps only the classes in keep_classes; anything else the model reports is dropped. Labels show "
+        "the model's class id."),
+    "largest_segment": OperationText(
+        "3. Largest segment",
+        "Each mask keeps its largest connected piece (4- or 8-connected pixels); the pieces cut off are "
+        "drawn orange and the label counts the parts."),
+    "overlap_filter": OperationText(
+        "4. Overlap filter",
+        "Where two masks overlap by more than max_iou (intersection over union; the same object seen as "
+        "trunk and post), the lower-scoring one is dropped. 3/7 makes the original's decisions at its 0.3 "
+        "overlap."),
+    "depth_percentile": OperationText(
+        "5. Depth",
+        "Depth of each mask: the given percentile of its valid depth pixels between the top and bottom "
+        "ignore bands (darkened, over the colourised depth: red near, blue far); a mask with fewer than "
+        "min_points valid pixels is dropped."),
+    "depth_filter": OperationText(
+        "6. Depth filter",
+        "Keeps objects nearer than max_depth_m: the adjacent row only (the next one is about 3 m away)."),
+    "edge_filter": OperationText(
+        "7. Edge filter",
+        "Drops objects cut by the left or right border: more than max_fraction_in_edge of the mask in the "
+        "edge zones (edge_fraction of the width on each side, lightened)."),
+    "position_filter": OperationText(
+        "8. Position filter",
+        "The mask must reach below the cyan line (bottom_fraction of the height from the bottom) and "
+        "start above the magenta line (top_fraction from the top): drops stubs low in the frame and "
+        "objects too high in it."),
+    "width": OperationText(
+        "9. Width",
+        "Per row, the mask's left and right edges (yellow) and centre line (green); row widths are "
+        "corrected for the lean measured over segment_length_rows rows and the given percentile is the "
+        "width (magenta: the row nearest it). A mask needs min_rows measurable rows."),
+    "width_correction": OperationText(
+        "10. Width correction",
+        "width' = scale * width + slope * |u - cx| + intercept. Red: each object's x; dashed: the "
+        "principal point's column. The defaults change nothing."),
+}
+
+
+def step_summary(stats) -> str:
+    """One line on what an operation did: "in -> out instances, ms", then each removal with its reason."""
+    if not stats.called:
+        return "switched off" if not stats.included else "not called: no instances left"
+    text = f"{stats.instances_in} -> {stats.instances_out} instances, {1000 * stats.seconds:.2f} ms"
+    return text + "".join(f"; removed {r.index} ({r.class_name}): {r.reason}" for r in stats.removed)
