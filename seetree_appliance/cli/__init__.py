@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "seetree_appliance.cli.map_cmd",
     "seetree_appliance.cli.sim_cmd",
     "seetree_appliance.cli.eval_cmd",
+    "seetree_appliance.cli.gnss_drift_cmd",
     "seetree_appliance.cli.bench_cmd",
     "seetree_appliance.cli.demo_cmd",
     "seetree_appliance.cli.calibrate_cmd",

@@ -49,7 +49,9 @@ from seetree_appliance.sensors.samples import (
 )
 
 # -- the format ------------------------------------------------------------------------------------
-FORMAT = "seetree-recording/2"  # 2: frame_number in status; trunks and filter events
+FORMAT = "seetree-recording/3"  # 2: frame_number in status; trunks and filter events; 3: GnssFix.receiver
+# formats this version reads: format 2 differs only in GnssFix (no `receiver`; read back as "gnss")
+READABLE_FORMATS = (FORMAT, "seetree-recording/2")
 METADATA_NAME = "seetree_recording"  # the Metadata record every segment starts with
 PROFILE = "ros2"
 SCHEMA_ENCODING = "ros2msg"
@@ -95,7 +97,7 @@ SPECS: dict[str, tuple[tuple[str, str], ...]] = {
     "seetree_msgs/msg/GnssFix": (
         ("receipt_s", "f"), ("device_time_s", "f?"), ("lat_deg", "f?"), ("lon_deg", "f?"), ("altitude_m", "f?"),
         ("fix_quality", "i"), ("satellites", "i"), ("hdop", "f?"), ("speed_mps", "f?"), ("course_deg", "f?"),
-        ("lat_sd_m", "f?"), ("lon_sd_m", "f?"), ("date_utc", "s?")),
+        ("lat_sd_m", "f?"), ("lon_sd_m", "f?"), ("date_utc", "s?"), ("receiver", "s")),
     "seetree_msgs/msg/Orientation": (
         ("receipt_s", "f"), ("device_time_s", "f?"), ("quaternion_ijkr", "q"), ("yaw_rad", "f"),
         ("heading_map_rad", "f"), ("accuracy_rad", "f?"), ("status", "i")),
@@ -123,6 +125,11 @@ SPEC_CLASSES = {"seetree_msgs/msg/RgbdFrameInfo": RgbdFrame, "seetree_msgs/msg/G
                 "seetree_msgs/msg/Orientation": Orientation, "seetree_msgs/msg/WheelOdometry": WheelOdometry,
                 "seetree_msgs/msg/SensorHealth": SensorHealth, "seetree_msgs/msg/ApplianceStatus": ApplianceStatus,
                 "seetree_msgs/msg/TrunkObservations": TrunkObservations, "seetree_msgs/msg/FilterEvent": FilterEvent}
+# Older definitions this version still reads: decode type -> (the type it stands for, its fields).
+# A missing field takes the dataclass default. Format 2's GnssFix had no `receiver`.
+LEGACY_SPECS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
+    "seetree_msgs/msg/GnssFixFormat2": ("seetree_msgs/msg/GnssFix", SPECS["seetree_msgs/msg/GnssFix"][:-1]),
+}
 _ROS_TYPE = {"f": "float64", "i": "int64", "s": "string", "b": "bool", "q": "float64[4]", "p": "float64[]",
              "h": "seetree_msgs/SensorHealth[]", "v": "float64[]", "x": "float64[]", "B": "bool[]"}
 _EMPTY = {"f": math.nan, "i": 0, "s": ""}
@@ -130,9 +137,13 @@ _EMPTY = {"f": math.nan, "i": 0, "s": ""}
 FRAME_INFO_EXTRA = ("uint32 width", "uint32 height")
 
 
+def _spec(typename: str) -> tuple[tuple[str, str], ...]:
+    return SPECS[typename] if typename in SPECS else LEGACY_SPECS[typename][1]
+
+
 def msg_text(typename: str) -> str:
-    """The .msg definition of one seetree_msgs type."""
-    lines = ["uint64 none_mask"] + [f"{_ROS_TYPE[code.rstrip('?')]} {name}" for name, code in SPECS[typename]]
+    """The .msg definition of one seetree_msgs type (a current or a legacy one)."""
+    lines = ["uint64 none_mask"] + [f"{_ROS_TYPE[code.rstrip('?')]} {name}" for name, code in _spec(typename)]
     if typename == "seetree_msgs/msg/RgbdFrameInfo":
         lines += list(FRAME_INFO_EXTRA)
     return "\n".join(lines) + "\n"
@@ -145,7 +156,7 @@ def typestore():
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
     types: dict = {}
-    for typename in SPECS:  # SensorHealth before ApplianceStatus: dict order
+    for typename in (*SPECS, *LEGACY_SPECS):  # SensorHealth before ApplianceStatus: dict order
         types.update(get_types_from_msg(msg_text(typename), typename))
     ts.register(types)
     return ts
@@ -202,10 +213,11 @@ def to_msg(typename: str, obj: Any, **extra):
 
 
 def from_msg(typename: str, msg: Any, **extra) -> Any:
-    """The dataclass back from a decoded message (floats, ints and strings exactly as recorded)."""
+    """The dataclass back from a decoded message (floats, ints and strings exactly as recorded).
+    A legacy type (LEGACY_SPECS) gives the current dataclass, its missing fields at their defaults."""
     mask = int(msg.none_mask)
     values: dict[str, Any] = {}
-    for bit, (name, code) in enumerate(SPECS[typename]):
+    for bit, (name, code) in enumerate(_spec(typename)):
         base = code.rstrip("?")
         v = getattr(msg, name)
         if code.endswith("?") and mask >> bit & 1:
@@ -228,7 +240,7 @@ def from_msg(typename: str, msg: Any, **extra) -> Any:
         elif base in ("v", "x", "B"):
             arr = np.array(v, dtype=bool if base == "B" else np.float64)
             values[name] = frozen_array(arr.reshape(-1, 2) if base == "x" else arr)
-    return SPEC_CLASSES[typename](**values, **extra)
+    return SPEC_CLASSES[LEGACY_SPECS[typename][0] if typename in LEGACY_SPECS else typename](**values, **extra)
 
 
 # -- segment names -----------------------------------------------------------------------------------
@@ -511,9 +523,9 @@ class RecordingReader:
             if meta is None:
                 if isinstance(rec, Metadata) and rec.name == METADATA_NAME:
                     meta = dict(rec.metadata)
-                    if meta.get("format") != FORMAT:
+                    if meta.get("format") not in READABLE_FORMATS:
                         raise DataError(f"{where}: recording format {meta.get('format')!r}; this version reads "
-                                        f"{FORMAT!r}.")
+                                        f"{' and '.join(repr(f) for f in READABLE_FORMATS)}.")
                     report.session = meta.get("session", "")
                     if self.session is not None and report.session != self.session:
                         report.problem = f"skipped: session {report.session}, not {self.session}"
@@ -528,12 +540,17 @@ class RecordingReader:
                 role = rec.metadata.get("seetree_role", "")
                 if schema is None or role not in ROLES:
                     continue  # someone else's channel: ignore it
-                msgtype = ROLES[role][1]
-                if schema.name != msgtype or (msgtype.startswith("seetree_msgs/")
-                                              and _fields_of(schema.data) != _fields_of(schema_data(msgtype))):
+                msgtype = decode_as = ROLES[role][1]
+                if msgtype.startswith("seetree_msgs/") and schema.name == msgtype:
+                    # this version's definition, or an older one it still reads (LEGACY_SPECS)
+                    found = _fields_of(schema.data)
+                    decode_as = next((t for t in (msgtype, *(k for k, (cur, _) in LEGACY_SPECS.items()
+                                                             if cur == msgtype))
+                                      if found == _fields_of(schema_data(t))), "")
+                if schema.name != msgtype or not decode_as:
                     raise DataError(f"{where}, topic {rec.topic}: schema {schema.name} differs from this "
                                     f"version's {msgtype}; the recording was written by another format version.")
-                roles[rec.id] = (role, msgtype)
+                roles[rec.id] = (role, decode_as)
             elif isinstance(rec, Message):
                 role, msgtype = roles.get(rec.channel_id, ("", ""))
                 if not role or role in VIEW_ROLES:

@@ -48,6 +48,9 @@ class GnssFix:
     lat_sd_m: float | None = None  # GST
     lon_sd_m: float | None = None
     date_utc: str | None = None  # RMC date as YYYY-MM-DD
+    # which receiver made the fix: "gnss" is the appliance's own; a second one (e.g. an RTK
+    # reference, `seetree gnss-drift`) is recorded beside it under its own name
+    receiver: str = "gnss"
 
 
 @dataclass(frozen=True)
