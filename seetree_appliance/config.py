@@ -24,6 +24,7 @@ from seetree_appliance.errors import ConfigError
 from seetree_appliance.outputs.nmea_server import NmeaSettings
 from seetree_appliance.display.settings import DisplaySettings
 from seetree_appliance.display.tuning import WidthPipelineConfig
+from seetree_appliance.mapping.settings import MappingSettings
 from seetree_appliance.outputs.status_http import HttpSettings
 from seetree_appliance.runtime.checkpoint import CheckpointSettings
 from seetree_appliance.runtime.gnss_health import GnssHealthSettings
@@ -175,6 +176,9 @@ class SimulationConfig:
     row_lead_m: float = _key(40.0, unit="m", lo=1.0, hi=500.0, doc="demo drive: metres of row before the turn")
     next_row_m: float = _key(25.0, unit="m", lo=1.0, hi=500.0, doc="demo drive: metres into the next row")
     serpentine_rows: int = _key(5, lo=2, hi=100, doc="serpentine drive: how many whole rows")
+    start_s: float = _key(0.0, unit="s", lo=0.0, hi=86400.0,
+                          doc="start the drive this far in (a restarted appliance on a vehicle that carries "
+                              "on from where it was)")
 
 
 @dataclass(frozen=True)
@@ -201,6 +205,7 @@ class AppConfig:
     http_output: HttpSettings = field(default_factory=HttpSettings)
     display: DisplaySettings = field(default_factory=DisplaySettings)
     width_pipeline: WidthPipelineConfig = field(default_factory=WidthPipelineConfig)
+    mapping: MappingSettings = field(default_factory=MappingSettings)
 
 
 SECTIONS: dict[str, type] = {
@@ -224,6 +229,7 @@ SECTIONS: dict[str, type] = {
     "http_output": HttpSettings,
     "display": DisplaySettings,
     "width_pipeline": WidthPipelineConfig,
+    "mapping": MappingSettings,
 }
 
 

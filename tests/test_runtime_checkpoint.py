@@ -1,5 +1,6 @@
 """The pose checkpoint: atomic writes (fsync'ed, renamed), and a reader that never trusts a bad file."""
 
+import errno
 import json
 import math
 import os
@@ -171,7 +172,7 @@ def test_checkpointer_rate_limits_and_never_writes_an_unconverged_pose(tmp_path)
     assert not path.exists()
     assert c.offer(_est(x=3.0), "wheel_imu")
     mono.t += 1.0
-    assert not c.offer(_est(x=3.5), "wheel_imu")  # within interval_s
+    assert not c.offer(_est(x=3.3), "wheel_imu")  # within interval_s (and less than move_write_m away)
     mono.t += 5.0
     assert not c.offer(_est(x=4.0, converged=False), "wheel_imu")  # never over a converged one
     assert not c.offer(_est(x=4.0), "wheel_imu", trusted=False)  # nor a pose the lost detector doubts
@@ -192,6 +193,23 @@ def test_checkpointer_survives_a_failing_disk(tmp_path, caplog):
     with caplog.at_level("WARNING", logger="seetree.runtime.checkpoint"):
         assert not c.offer(_est(), "wheel")
     assert c.errors == 1 and "missing-dir" in c.last_error and "not written" in caplog.text
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS, errno.EDQUOT])
+def test_an_injected_disk_fault_keeps_the_last_checkpoint_and_writing_resumes(tmp_path, code):
+    path = tmp_path / "pose.json"
+    mono = _Clock(100.0)
+    c = Checkpointer(MAP, CheckpointSettings(path=str(path), interval_s=5.0), clock=_Clock(NOW), monotonic=mono)
+    assert c.offer(_est(x=3.0), "wheel_imu")
+    before = path.read_bytes()
+    c.inject_disk_fault(code)
+    mono.t += 6.0
+    assert not c.offer(_est(x=5.0), "wheel_imu")
+    assert c.errors == 1 and os.strerror(code) in c.last_error
+    assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["pose.json"]  # no temp left
+    c.inject_disk_fault(None)
+    mono.t += 6.0
+    assert c.offer(_est(x=7.0), "wheel_imu") and read_checkpoint(path, MAP, 60.0, now=NOW).pose.x_m == 7.0
 
 
 def test_settings_validation_names_the_section_and_key():

@@ -66,9 +66,9 @@ def test_frozen_fixes_while_the_wheels_move_are_flagged_but_not_while_standing()
     _drive(h, 0.0, 3.0)
     frozen = _drive(h, 3.0, 6.0, fix=lambda t, x, y: _fix(t, 1.5, 0.0), x0=1.5)
     problems = [v.problem for v in frozen]
-    # 0.5 m/s: the wheels have gone 0.5 m after a second of identical fixes.
+    # 0.5 m/s: the wheels have gone frozen_min_motion_m (0.2 m) after 0.4 s of identical fixes.
     first = problems.index("frozen")
-    assert 3 <= first <= 6, problems
+    assert 1 <= first <= 3, problems
     assert h.state == "frozen" and "unchanged" in h.detail
     still = GnssHealth(FRAME)
     vs = _drive(still, 0.0, 5.0, speed=0.0)
@@ -165,6 +165,20 @@ def test_slow_drift_is_caught_although_no_step_is_a_jump():
     assert "m/s" in vs[first].detail
 
 
+def test_a_receiver_running_ahead_along_the_travel_is_caught_in_seconds_and_wheel_slip_is_not():
+    h = GnssHealth(FRAME)
+    _drive(h, 0.0, 12.0, speed=0.4)
+    # 0.25 m/s ahead along the travel, what GNSS odometry turns into distance: the short window
+    vs = _drive(h, 12.0, 20.0, speed=0.4, x0=4.8, fix=lambda t, x, y: _fix(t, x + 0.25 * (t - 12.0), y))
+    problems = [v.problem for v in vs]
+    first = problems.index("drift")
+    assert first / 5.0 < 3.0 and "along the travel" in vs[first].detail, problems
+    slip = GnssHealth(FRAME)  # a slip burst: the wheels 25 % fast for 2 s, the receiver right
+    _drive(slip, 0.0, 12.0, speed=0.4)
+    vs = _drive(slip, 12.0, 14.0, speed=0.5, x0=4.8, fix=lambda t, x, y: _fix(t, 4.8 + 0.4 * (t - 12.0), 0.0))
+    assert all(v.problem is None for v in vs), [v.detail for v in vs if v.problem]
+
+
 # -- on a simulated drive: the filter keeps localizing through GNSS faults ----------------------
 
 @pytest.fixture(scope="module")
@@ -249,11 +263,48 @@ def test_a_slow_drift_is_dropped_and_the_filter_stays_within_half_a_metre(drive)
     gy[late] += 0.2 * (g.t_s[late] - 40.0) * math.sin(h)
     errs, srcs, sel = _run_with_faults(m, sim, run, gx, gy, use_health=True)
     t_off, src, why = next(s for s in sel.switches if s[0] >= 39.0)
-    assert src == "wheel_imu" and "drift" in why and t_off - 40.0 < 12.0
-    assert srcs[-1] == "wheel_imu"
+    # suspect first (the short along-track window, no recovery wait), then judged a drift
+    assert src == "wheel_imu" and ("drift" in why or "suspect" in why) and t_off - 40.0 < 12.0
+    assert sel.health.counts["drift"] > 0 and srcs[-1] == "wheel_imu"
     assert errs.max() < 0.5
     blind, _, _ = _run_with_faults(m, sim, run, gx, gy, use_health=False)
     assert blind[-1] > 2.0
+
+
+def _health_over(m, sim, gx, gy):
+    """GnssHealth fed the drive's wheels (with the IMU heading) and fixes at (gx, gy): the health,
+    and per fix whether GNSS was usable."""
+    g, imu, w = sim.gnss, sim.imu, sim.wheel
+    lon, lat = m.frame.to_lonlat(gx, gy)
+    w_yaw = odo.imu_heading_at(w.t_s, imu.t_s, imu.yaw_rad)
+    w_d = np.concatenate([[0.0], 0.5 * (w.v_mps[1:] + w.v_mps[:-1]) * np.diff(w.t_s)])
+    health, iw, usable = GnssHealth(m.frame), 0, []
+    for t, la, lo in zip(g.t_s, lat, lon):
+        while iw < len(w.t_s) and w.t_s[iw] <= t:
+            health.on_motion(w.t_s[iw], w_d[iw], w_yaw[iw])
+            iw += 1
+        health.on_fix(GnssFix(float(t), float(t), float(la), float(lo), None, 1, 14, 0.9, None, None))
+        usable.append(health.usable(float(t)))
+    return health, np.array(usable)
+
+
+def test_on_a_clean_drive_nothing_is_a_fault_and_a_run_ahead_is_passed_over_within_a_second_and_a_half(drive):
+    m, sim, run = drive
+    g = sim.gnss
+    health, usable = _health_over(m, sim, g.x_m, g.y_m)
+    late = g.t_s > 5.0  # after the start-up wait
+    print(f"clean: suspect {health.suspects} fixes, GNSS unusable {1 - usable[late].mean():.3f} of the time")
+    assert not any(health.counts.values()) and usable[late].mean() > 0.95  # short suspect spells only
+    h = float(run.truth_heading_rad[0])
+    gx, gy = g.x_m.copy(), g.y_m.copy()
+    on = g.t_s >= 40.0
+    gx[on] += 0.25 * (g.t_s[on] - 40.0) * math.cos(h)  # 0.25 m/s ahead along the row
+    gy[on] += 0.25 * (g.t_s[on] - 40.0) * math.sin(h)
+    health, usable = _health_over(m, sim, gx, gy)
+    passed_over = g.t_s[on][~usable[on]]
+    assert passed_over.size and passed_over[0] - 40.0 <= 1.5, passed_over[:3]
+    assert health.counts["drift"] > 0 and not usable[g.t_s > 45.0].any()  # then judged a drift for good
+    print(f"run-ahead: passed over {passed_over[0] - 40.0:.2f} s after it began")
 
 
 # -- settings --------------------------------------------------------------------------------------

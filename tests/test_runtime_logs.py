@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import io
 import logging
 import os
@@ -71,6 +72,28 @@ def test_setup_is_idempotent_and_survives_an_unwritable_directory(tmp_path, rest
     ours = [h for h in logging.getLogger().handlers if getattr(h, "_seetree_handler", False)]
     assert ours == handle2.handlers and len(ours) == 1  # the first setup's handlers were replaced
     handle2.close()
+
+
+def test_a_failing_disk_loses_lines_without_a_traceback_and_keeps_the_file(tmp_path, restore_root):
+    err = io.StringIO()
+    handle = setup_logging(LoggingSettings(directory=str(tmp_path), console="off"), stream=err)
+    log = logging.getLogger("seetree.test")
+    for k in range(3):
+        log.warning("before %d", k)
+    before = handle.log_path.read_bytes()
+    handle.inject_disk_fault(errno.ENOSPC)
+    for k in range(200):
+        log.warning("during %d %s", k, "x" * 60)
+    handle.inject_disk_fault(None)
+    log.warning("after")
+    lost = handle.file_write_errors
+    handle.close()
+    text = handle.log_path.read_bytes()
+    assert text.startswith(before) and text.decode().splitlines()[-1].endswith("after")
+    assert 150 <= lost <= 200  # the lines the disk could not take (what a buffer held may come through)
+    notes = err.getvalue().splitlines()
+    assert len(notes) == 2 and "cannot write (No space left on device [ENOSPC])" in notes[0]
+    assert "writable again" in notes[1] and "Traceback" not in err.getvalue()
 
 
 def test_console_format_plain_and_under_journald(tmp_path, restore_root):

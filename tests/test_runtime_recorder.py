@@ -563,6 +563,40 @@ def test_permission_denied_and_unwritable_directory(tmp_path):
     rec.close()
 
 
+def test_an_injected_disk_fault_counts_every_message_that_never_reached_the_disk(tmp_path):
+    """inject_disk_fault (the fault suite's full disk): the open chunk's messages are lost with the
+    failed write, and counted as not recorded; everything is either on disk or counted."""
+    opened = threading.Event()
+
+    def opener(path: Path):
+        opened.set()
+        return open(path, "xb", buffering=0)
+
+    rec = Recorder(tmp_path, settings(chunk_kb=64, retry_s=0.05, retry_max_s=0.1), opener=opener).start()
+    items = stream(30)
+    record_all(rec, items[:120])
+    rec.inject_disk_fault(errno.ENOSPC)
+    for it in items[120:240]:
+        rec.record(it)
+    assert rec.flush(10.0)
+    st = rec.stats()
+    assert st["state"] == "degraded" and st["errors"] >= 1 and "disk" in st["message"]
+    assert sum(st["dropped_degraded"].values()) > 0
+    opened.clear()
+    rec.inject_disk_fault(None)  # the disk works again: the retry opens a new segment
+    assert opened.wait(5.0)
+    for it in items[240:]:
+        rec.record(it)
+    assert rec.flush(10.0) and rec.stats()["state"] == "recording"
+    assert rec.close()
+    st = rec.stats()
+    got = list(read_recording(tmp_path))
+    assert len(got) == sum(st["messages"].values())
+    assert sum(st["messages"].values()) + sum(st["dropped_degraded"].values()) == len(items)
+    assert all(same(a, b) for a, b in zip(items[:120], got))  # what was written before is all there
+    assert st["recovered_segments"] == 1 and not any(s.partial for s in list_segments(tmp_path))
+
+
 def test_low_free_space_pauses_before_the_disk_is_full(tmp_path):
     free = {"bytes": 10 << 30}
     rec = Recorder(tmp_path, settings(min_free_mb=100.0), free_bytes=lambda d: free["bytes"]).start()

@@ -349,7 +349,8 @@ def test_stop_returns_within_a_second(monkeypatch, notify_socket):
 # -- settings ---------------------------------------------------------------------------------
 def test_settings_defaults_and_overrides():
     cfg = watchdog_config_from_mapping({})
-    assert cfg == WatchdogConfig() and cfg.required == {"camera": 2.0, "imu": 1.0}
+    # the camera alone: a silent IMU is bridged by the wheels, a restart would not bring it back (docs/reliability.md)
+    assert cfg == WatchdogConfig() and cfg.required == {"camera": 2.0}
     cfg = watchdog_config_from_mapping({"required_sensors": "wheel , gnss", "gnss_max_age_s": 3})
     assert cfg.required == {"wheel": 2.0, "gnss": 3.0} and isinstance(cfg.gnss_max_age_s, float)
     assert watchdog_config_from_mapping({"required_sensors": ""}).required == {}

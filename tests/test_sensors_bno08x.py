@@ -213,6 +213,26 @@ def test_a_silent_device_fails_within_the_open_timeout_with_a_clear_message(run)
     _no_stray_threads(src)
 
 
+def test_a_device_silent_at_power_on_is_picked_up_when_it_answers_and_a_stuck_rotation_repeats(run):
+    emu = _emulator(run, silent=True)
+    thread = SensorThread(_source(emu, open_timeout_s=2.5), queue_size=512, backoff_initial_s=0.05,
+                          backoff_max_s=0.2).start()
+    assert not thread.wait_opened(3.0) and thread.stats()["errors"] >= 1  # no answer: it keeps trying
+    emu.silent = False
+    assert thread.wait_opened(10.0)
+    first = thread.queue.get(timeout_s=5.0)
+    assert first is not None
+    emu.freeze_rotation()
+    stuck = [thread.queue.get(timeout_s=1.0) for _ in range(60)][-40:]  # past what was in flight
+    emu.unfreeze_rotation()
+    assert all(s is not None for s in stuck)
+    assert len({_raw(s) for s in stuck}) == 1  # the same rotation, report after report ...
+    assert len({s.device_time_s for s in stuck}) == len(stuck)  # ... at their own times
+    moving = [thread.queue.get(timeout_s=1.0) for _ in range(60)][-20:]
+    assert len({_raw(s) for s in moving}) > 10
+    assert _stop_all(thread, emu) < 1.0
+
+
 def test_a_sensor_wired_for_uart_rvc_is_named_in_the_error(run):
     emu = _emulator(run, rvc=True)
     src = _source(emu, open_timeout_s=1.0)

@@ -192,6 +192,51 @@ def test_unplug_and_replug_is_survived_and_the_gap_reported(sim_run):
     print(f"\nunplug/replug: gap {stats['gaps_s'][0]:.2f} s, {len(lost)} epochs lost, opens {stats['opens']}")
 
 
+# -- position faults ---------------------------------------------------------------------------------
+def test_frozen_jumped_and_drifting_positions_reach_the_driver_as_the_receiver_reports_them(sim_run):
+    frame = sim_run.world.frame
+    with SimulatedZedF9P(sim_run, end_s=8.0) as dev:
+        _source, thread, got = run_thread(dev)
+        t = lambda: dev.sent[-1].epoch.device_time_s
+        assert got.wait_for(lambda f: f.device_time_s >= 36000.5, 5.0)
+        dev.freeze()
+        frozen_from = t()
+        assert dev.wait_epochs(dev.sent_count + 6, 3.0)
+        dev.unfreeze()
+        dev.jump(20.0, -5.0)
+        jumped_from = t()
+        assert dev.wait_epochs(dev.sent_count + 5, 3.0)
+        dev.jump(0.0, 0.0)
+        dev.drift(1.0, 0.5)
+        drift_from = t()
+        assert dev.wait_epochs(dev.sent_count + 10, 3.0)
+        dev.drift(0.0)
+        last = t()
+        assert got.wait_for(lambda f: f.device_time_s >= last, 3.0)
+        assert thread.stop()
+        truth = {round(e.device_time_s, 3): e for e in dev.epochs}
+    fixes = {round(f.device_time_s, 3): f for f in got.fixes}
+    sent = by_time(dev)
+
+    def off(key):  # the reported fix minus the run's position there, map metres
+        f, e = fixes[key], truth[key]
+        fx, fy = frame.to_xy(f.lon_deg, f.lat_deg)
+        ex, ey = frame.to_xy(e.lon_deg, e.lat_deg)
+        return float(fx - ex), float(fy - ey)
+
+    frozen = [k for k in sorted(fixes) if sent[k].fault == "frozen"]
+    assert len(frozen) >= 5 and all(k > frozen_from for k in frozen)
+    assert len({(fixes[k].lat_deg, fixes[k].lon_deg) for k in frozen}) == 1  # the time goes on, the position not
+    jumped = [k for k in sorted(fixes) if jumped_from < k <= drift_from and sent[k].fault == "offset"]
+    assert len(jumped) >= 4 and all(np.allclose(off(k), (20.0, -5.0), atol=0.01) for k in jumped)
+    drifted = [k for k in sorted(fixes) if drift_from < k <= last and sent[k].fault == "offset"]
+    walked = [np.hypot(*off(k)) for k in drifted]
+    assert len(walked) >= 8 and np.all(np.diff(walked) > 0.09)  # 1 m/s at 10 Hz: 0.1 m more each epoch
+    x, y = off(drifted[-1])
+    assert np.isclose(np.arctan2(y, x), 0.5, atol=0.01)
+    assert max_position_error_deg([fixes[k] for k in sorted(fixes) if not sent[k].fault], sent) <= 1e-7
+
+
 # -- ports ----------------------------------------------------------------------------------------
 def test_a_missing_port_raises_device_error_saying_what_to_check(tmp_path):
     port = str(tmp_path / "ttyNOPE")

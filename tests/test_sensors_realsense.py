@@ -82,6 +82,23 @@ def drive(orchard_map):
         after: list = []
         wait_until(lambda: len(after) >= 30, thread, 10.0, collect=after)
         result.update(after=after, stats_after=thread.stats())
+        # the device's own faults: damaged framesets, a covered lens, a stream that stalls attached
+        faulty: list = []
+        sim.corrupt_next(3, "truncated")
+        sim.corrupt_next(3, "garbled")
+        wait_until(lambda: source.stats()["rejected"] == {"truncated": 3, "garbled": 3}, thread, 5.0, collect=faulty)
+        sim.cover_lens("dark")
+        wait_until(lambda: sim.faults_sent["dark"] >= 5, thread, 5.0, collect=faulty)
+        sim.cover_lens("blank")
+        wait_until(lambda: sim.faults_sent["blank"] >= 5, thread, 5.0, collect=faulty)
+        sim.uncover_lens()
+        errors = thread.stats()["errors"]
+        sim.pause_frames()
+        stalled = wait_until(lambda: thread.stats()["errors"] > errors, thread, 5.0, collect=faulty)
+        sim.resume_frames()
+        n = len(faulty)
+        wait_until(lambda: len(faulty) >= n + 10, thread, 10.0, collect=faulty)
+        result.update(faulty=faulty, stalled=stalled, stats_faulty=thread.stats())
         t = time.monotonic()
         result["thread_stopped"] = thread.stop(timeout_s=1.0)
         result["stop_s"] = time.monotonic() - t
@@ -160,6 +177,48 @@ def test_unplug_and_replug_are_survived_with_the_gap_reported(drive):
         sent = drive["sim"].sent[f.frame_number]
         assert (frame_crc(f.rgb), frame_crc(f.depth_mm)) == (sent.rgb_crc, sent.depth_crc)
     print(f"\nunplugged {drive['unplugged_s']:.2f} s; gap reported {gap:.2f} s; errors {stats['errors']}")
+
+
+def test_damaged_frames_are_rejected_a_covered_lens_is_delivered_and_a_stall_reopens(drive):
+    from seetree_appliance.runtime.perception_worker import blind_reason
+
+    sim, faulty, st = drive["sim"], drive["faulty"], drive["stats_faulty"]
+    driver = st["driver"]
+    assert driver["rejected"] == {"truncated": 3, "garbled": 3}, driver["rejected"]
+    damaged = {n for n, f in sim.sent.items() if f.fault in ("truncated", "garbled")}
+    got = {f.frame_number for f in faulty}
+    assert len(damaged) == 6 and not damaged & got  # none delivered ...
+    for f in faulty:  # ... and what was delivered is what was sent, covered lens or not
+        sent = sim.sent[f.frame_number]
+        assert (frame_crc(f.rgb), frame_crc(f.depth_mm)) == (sent.rgb_crc, sent.depth_crc)
+        assert (blind_reason(f.rgb, f.depth_mm) is not None) == (sent.fault in ("dark", "blank")), sent.fault
+    assert sum(sim.sent[n].fault in ("dark", "blank") for n in got) >= 10
+    # attached but silent: the driver calls it a stall, reopens the same device, and frames come back
+    assert drive["stalled"] and sim.paused_skipped > 0 and st["state"] == "running"
+    assert faulty[-1].frame_number > max(n for n, f in sim.sent.items() if f.fault == "blank") + 10
+
+
+def test_frame_problem_finds_cut_and_noisy_buffers_only():
+    from seetree_appliance.sensors.realsense import frame_problem
+
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(90, 100, (480, 848, 3)).astype(np.uint8)
+    depth = np.full((480, 848), 2000, np.uint16)
+    depth[:, :300] = 0  # holes are not damage
+    assert frame_problem(rgb, depth, 0.001) is None
+    assert frame_problem(np.zeros_like(rgb), np.zeros_like(depth), 0.001) is None  # black: perception's call
+    cut = rgb.copy()
+    cut[400:] = 0
+    assert frame_problem(cut, depth, 0.001).startswith("truncated: the last 80 of 480 rows of the colour")
+    short = depth.copy()
+    short[300:] = 0
+    assert "depth" in frame_problem(rgb, short, 0.001)
+    noisy = rgb.copy()
+    noisy[100:200] = rng.integers(0, 256, noisy[100:200].shape)
+    assert frame_problem(noisy, depth, 0.001).startswith("garbled: 100 of 480 colour rows")
+    garbled = depth.copy()
+    garbled[200:260] = rng.integers(1, 65536, garbled[200:260].shape)
+    assert "depth rows are noise" in frame_problem(rgb, garbled, 0.001)
 
 
 def test_every_thread_stops_within_a_second(drive):

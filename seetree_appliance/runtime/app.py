@@ -59,6 +59,7 @@ class Appliance:
         self.emit = emit
         self.print_interval_s = print_interval_s
         self.map = load_any(cfg.map.path)
+        self._segmenter = self._load_segmenter()  # before the simulated drive: a bad model is refused in seconds
         self.hub = StatusHub()
         self._stopped = False
         self._stop_event = threading.Event()
@@ -88,6 +89,10 @@ class Appliance:
 
             http = StatusHttpServer(self.hub, cfg.http_output)
             self.outputs.append(("HTTP status", http))
+            if self.rig is not None:  # simulated devices only: the truth the fault suite measures against
+                from seetree_appliance.outputs.status_http import SIM_TRUTH_PATH, sim_truth_route
+
+                http.add_route(SIM_TRUTH_PATH, sim_truth_route(self.hub, self.sim_truth_at))
             if cfg.display.enabled:
                 from seetree_appliance.display.context import DisplayContext
                 from seetree_appliance.display.server import Display
@@ -126,10 +131,13 @@ class Appliance:
         sim_cam = replace(base.camera, mount_x_m=cam.lever_arm_x_m, mount_y_m=cam.lever_arm_y_m,
                           mount_yaw_deg=cam.yaw_deg, fps=float(cam.fps))
         sim = self.cfg.simulation
-        return SimulatedRig.from_map(self.map, seed=sim.seed, sim_config=replace(base, camera=sim_cam),
-                                     camera_preset=f"{cam.width_px}x{cam.height_px}@{cam.fps}", devices=devices,
-                                     drive=sim.drive, row_lead_m=sim.row_lead_m, next_row_m=sim.next_row_m,
-                                     serpentine_rows=sim.serpentine_rows)
+        try:
+            return SimulatedRig.from_map(self.map, seed=sim.seed, sim_config=replace(base, camera=sim_cam),
+                                         camera_preset=f"{cam.width_px}x{cam.height_px}@{cam.fps}", devices=devices,
+                                         drive=sim.drive, row_lead_m=sim.row_lead_m, next_row_m=sim.next_row_m,
+                                         serpentine_rows=sim.serpentine_rows, start_s=sim.start_s)
+        except ValueError as exc:  # start_s past the drive's end
+            raise ConfigError(self.source, str(exc), section="simulation", key="start_s") from None
 
     def _build_sensor_threads(self) -> dict[str, SensorThread]:
         c = self.cfg
@@ -157,12 +165,16 @@ class Appliance:
             raise ConfigError(self.source, "the appliance needs a camera", section="camera", key="source")
         return {name: SensorThread(src, queue_size=QUEUE_SIZES[name]) for name, src in sources.items()}
 
-    def _build_perception(self) -> PerceptionWorker:
+    def _load_segmenter(self):
         from seetree_appliance.perception import Segmenter, SegmenterConfig
 
         p = self.cfg.perception
         providers = tuple(s.strip() for s in p.providers.split(",") if s.strip())
-        segmenter = Segmenter(p.model, SegmenterConfig(providers=providers, source=self.source))
+        return Segmenter(p.model, SegmenterConfig(providers=providers, source=self.source))
+
+    def _build_perception(self) -> PerceptionWorker:
+        p = self.cfg.perception
+        segmenter = self._segmenter
         vo = None if p.visual_odometry == "none" else p.visual_odometry
         if self.cfg.localization.odometry == "visual" and vo is None:
             raise ConfigError(self.source, "odometry = visual needs [perception] visual_odometry = orb or sift",
@@ -218,7 +230,8 @@ class Appliance:
                            gnss_enabled="gnss" in self.threads, first_fix_wait_s=FIRST_FIX_WAIT_S)
 
     def _build_systemd(self) -> None:
-        """READY=1 once every sensor has delivered, STATUS= per snapshot, and the watchdog."""
+        """READY=1 once the camera and an odometry source deliver (`readiness`), STATUS= per snapshot,
+        and the watchdog."""
         from seetree_appliance.runtime.watchdog import SystemdNotifier, Watchdog, ages_from_stats, status_subscriber
 
         self.notifier = SystemdNotifier(status_min_interval_s=self.cfg.watchdog.status_min_interval_s,
@@ -233,11 +246,30 @@ class Appliance:
         hang = os.environ.get("SEETREE_FAULT_HANG_LOOP_AFTER_S")
         self._hang_after_s = float(hang) if hang else None
 
+    def readiness(self) -> tuple[bool, list[str]]:
+        """(ready, sensors that have sent nothing yet). Ready once the camera and the sensors of
+        one odometry source the filter loop can use (the configured one or a bridge) deliver: a
+        sensor that never answers (an IMU wired wrong, a GNSS without a sky) must not keep the
+        appliance from coming up; the loop bridges it and picks it up when it answers."""
+        from seetree_appliance.runtime.owner import BRIDGE_NEEDS
+
+        delivered = {n for n, t in self.threads.items() if t.stats()["samples"] > 0}
+        silent = [n for n in self.threads if n not in delivered]
+        needs = dict(BRIDGE_NEEDS, visual=("imu",))
+        sources = (self.cfg.localization.odometry,) + self.owner.bridge_sources
+        odometry_up = any(all(n in delivered for n in needs[s]) for s in sources if s in needs)
+        return "camera" in delivered and odometry_up, silent
+
     def _check_ready(self) -> None:
-        if not self.ready_sent and all(t.stats()["samples"] > 0 for t in self.threads.values()):
+        if self.ready_sent:
+            return
+        ready, silent = self.readiness()
+        if ready:
             self.ready_sent = True
-            self.notifier.ready(f"sensors up ({', '.join(self.threads)}); localizing")
-            logger.info("every sensor delivers: READY=1")
+            also = f"; no data yet from {', '.join(silent)}" if silent else ""
+            up = ", ".join(n for n in self.threads if n not in silent)
+            self.notifier.ready(f"sensors up ({up}){also}; localizing")
+            logger.info("the camera and odometry deliver: READY=1%s", also)
 
     def sensor_stats(self) -> dict[str, dict]:
         return {name: t.stats() for name, t in self.threads.items()}
@@ -276,7 +308,7 @@ class Appliance:
     def drive_remaining_s(self) -> float | None:
         if self.rig is None or self._t0 is None:
             return None
-        return self.rig.run.truth.duration_s - (self._clock() - self._t0)
+        return self.rig.run.truth.duration_s - self.rig.start_s - (self._clock() - self._t0)
 
     def wait(self, duration_s: float | None = None) -> None:
         """Until request_stop(), `duration_s`, or (simulated) the end of the drive."""
@@ -325,10 +357,18 @@ class Appliance:
 
     # -- truth (simulated devices only), live lines, summary --------------------------------
     def truth_xy_at(self, t_s: float) -> tuple[float, float] | None:
+        truth = self.sim_truth_at(t_s)
+        return None if truth is None else (truth["x_m"], truth["y_m"])
+
+    def sim_truth_at(self, t_s: float) -> dict | None:
+        """The simulated vehicle at monotonic time `t_s` (drive time, x, y, heading), None without a
+        simulated drive or before start."""
         if self.rig is None or self._t0 is None:
             return None
-        s = self.rig.run.truth.sample(np.array([max(0.0, t_s - self._t0)]))
-        return float(s["x_m"][0]), float(s["y_m"][0])
+        drive_t = self.rig.start_s + max(0.0, t_s - self._t0)
+        s = self.rig.run.truth.sample(np.array([drive_t]))
+        return {"drive_time_s": drive_t, "x_m": float(s["x_m"][0]), "y_m": float(s["y_m"][0]),
+                "heading_rad": float(s["heading_rad"][0])}
 
     def _on_status(self, status: ApplianceStatus) -> None:
         err = None
@@ -389,7 +429,7 @@ class Appliance:
             t_conv = self.first_converged[0]
             out["time_to_convergence_s"] = round(t_conv - self._t0, 2)
             if self.rig is not None:
-                truth = self.rig.run.truth.sample(np.array([t_conv - self._t0]))
+                truth = self.rig.run.truth.sample(np.array([self.rig.start_s + t_conv - self._t0]))
                 out["distance_to_convergence_m"] = round(float(truth["distance_m"][0]), 2)
             errs = np.array(self.errors_after_convergence, dtype=np.float64)  # a copy: the list grows on
             if errs.size:
@@ -433,13 +473,13 @@ def gnss_supervision(orchard_map, cfg: AppConfig, sensors: tuple[str, ...], odom
     if "gnss" not in sensors:
         return None, None
     health = GnssHealth(orchard_map.frame, cfg.gnss_health)
-    selector = None
-    if odometry == "gnss":  # fall back to the next source while GNSS is unhealthy
-        selector = OdometrySelector(health, cfg.gnss_health)
-        selector.set_available("wheel_imu", "wheel" in sensors and "imu" in sensors, now_s, "needs wheel and IMU")
-        selector.set_available("wheel", "wheel" in sensors, now_s, "needs wheel odometry")
-        selector.set_available("visual", cfg.perception.visual_odometry != "none" and "imu" in sensors,
-                               now_s, "needs [perception] visual_odometry and the IMU")
+    # Whenever GNSS is on: the display may switch the odometry to GNSS, which must then fall back
+    # to the next source while GNSS is unhealthy too (the owner asks it only while GNSS is configured).
+    selector = OdometrySelector(health, cfg.gnss_health)
+    selector.set_available("wheel_imu", "wheel" in sensors and "imu" in sensors, now_s, "needs wheel and IMU")
+    selector.set_available("wheel", "wheel" in sensors, now_s, "needs wheel odometry")
+    selector.set_available("visual", cfg.perception.visual_odometry != "none" and "imu" in sensors,
+                           now_s, "needs [perception] visual_odometry and the IMU")
     return health, selector
 
 

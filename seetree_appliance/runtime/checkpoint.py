@@ -22,6 +22,7 @@ Pure logic plus file I/O; no threads.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import logging
@@ -42,6 +43,7 @@ logger = logging.getLogger("seetree.runtime.checkpoint")
 FORMAT = "seetree-pose-checkpoint"
 VERSION = 1
 TEMP_SUFFIX = ".tmp"
+MOVE_WRITE_MIN_GAP_S = 1.0  # the most often move_write_m writes (SD-card wear: one small file a second)
 
 # Reasons `read_checkpoint` gives (CheckpointRead.reason).
 OK = "ok"
@@ -71,6 +73,9 @@ class CheckpointSettings:
                              doc="closer than this (and within min_turn_deg) to the last write: standing still")
     min_turn_deg: float = _key(3.0, unit="deg", lo=0.0, hi=180.0,
                                doc="heading change under which the vehicle counts as standing still")
+    move_write_m: float = _key(0.5, unit="m", lo=0.0, hi=100.0,
+                               doc="moved this far since the last write: write before interval_s (at most once "
+                                   "a second), so a crash loses at most this much travel; 0: off")
     max_age_s: float = _key(600.0, unit="s", lo=1.0, hi=30.0 * 86400.0,
                             doc="an older checkpoint is not used to start (the vehicle may have been moved)")
     future_tolerance_s: float = _key(120.0, unit="s", lo=0.0, hi=86400.0,
@@ -193,16 +198,21 @@ def checkpoint_json(pose: CheckpointPose, orchard_map: OrchardMap,
 
 
 def write_checkpoint(path: str | os.PathLike, pose: CheckpointPose, orchard_map: OrchardMap,
-                     identity: Mapping[str, Any] | None = None) -> None:
+                     identity: Mapping[str, Any] | None = None, *, fault: int | None = None) -> None:
     """Write the checkpoint atomically: temp file in the same directory, write, flush, fsync,
     os.replace over `path`, fsync the directory. Raises OSError (the temp file is removed);
-    `Checkpointer` catches and logs it."""
+    `Checkpointer` catches and logs it. `fault` (an errno, fault injection) fails it as that
+    disk would: EROFS at the temp file's creation, anything else (ENOSPC, EDQUOT) at its write."""
     path = os.fspath(path)
     text = checkpoint_json(pose, orchard_map, identity)
     directory = os.path.dirname(os.path.abspath(path))
+    if fault in (errno.EROFS, errno.EACCES, errno.EPERM):
+        raise OSError(fault, os.strerror(fault), directory)
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=TEMP_SUFFIX, dir=directory)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
+            if fault is not None:
+                raise OSError(fault, os.strerror(fault), tmp)
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
@@ -369,6 +379,7 @@ class Checkpointer:
         self.writes = 0
         self.errors = 0
         self.last_error: str | None = None
+        self.disk_fault: int | None = None  # inject_disk_fault
         removed = remove_stale_temps(self.path)
         if removed:
             logger.info("removed %d temporary checkpoint file(s) left by an interrupted write", removed)
@@ -381,9 +392,14 @@ class Checkpointer:
         mono = self._monotonic() if now_monotonic_s is None else float(now_monotonic_s)
         if self._last_write_mono is not None:
             since = mono - self._last_write_mono
-            if since < self.settings.interval_s:
-                return False
             last = self.last_written
+            # A moving vehicle is followed every move_write_m: after a crash (kill -9, power cut) the
+            # restart's checkpoint square must still hold it (the fault suite's restart scenario).
+            moved_m = math.inf if last is None else math.hypot(estimate.x_m - last.x_m, estimate.y_m - last.y_m)
+            travelled = (self.settings.move_write_m > 0 and moved_m >= self.settings.move_write_m
+                         and since >= MOVE_WRITE_MIN_GAP_S)
+            if since < self.settings.interval_s and not travelled:
+                return False
             still = (last is not None
                      and math.hypot(estimate.x_m - last.x_m, estimate.y_m - last.y_m) < self.settings.min_move_m
                      and abs(math.remainder(estimate.heading_rad - last.heading_rad, 2 * math.pi))
@@ -393,7 +409,7 @@ class Checkpointer:
         utc = self._clock() if now_utc_s is None else float(now_utc_s)
         pose = CheckpointPose.from_estimate(estimate, odometry_source, utc, mono, self._boot_id)
         try:
-            write_checkpoint(self.path, pose, self.map, self._ident)
+            write_checkpoint(self.path, pose, self.map, self._ident, fault=self.disk_fault)
         except OSError as exc:
             self.errors += 1
             self.last_error = f"{self.path}: {exc.strerror or exc}"
@@ -404,6 +420,11 @@ class Checkpointer:
         self._last_write_mono = mono
         self.writes += 1
         return True
+
+    def inject_disk_fault(self, code: int | None) -> None:
+        """Fault injection (the fault suite): writes fail with errno `code` (ENOSPC, EROFS, EDQUOT)
+        until None; the checkpoint on disk stays the last one written before."""
+        self.disk_fault = int(code) if code is not None else None
 
     def read(self, now_utc_s: float | None = None, now_monotonic_s: float | None = None) -> CheckpointRead:
         """The checkpoint at `path`, checked against this map and the settings' age limits."""

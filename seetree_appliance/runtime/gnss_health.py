@@ -8,15 +8,24 @@ each fix against that motion:
 - `garbage`: missing, non-finite or impossible lat/lon (or a position the map frame cannot take);
 - `poor`: HDOP above `max_hdop`, or fewer than `min_satellites`;
 - `stale`: the same device time as the fix before (a repeated sentence);
-- `frozen`: the same position, fix after fix, while the wheels moved `frozen_min_motion_m`;
+- `frozen`: the same position, fix after fix, while the vehicle moved `frozen_min_motion_m`
+  (the dead-reckoned displacement, or the path length where the track has no heading);
 - `jump`: the displacement since the previous fix differs from the odometry's by more than
   jump_base_m + jump_per_hdop_m * HDOP + jump_motion_frac * |odometry| + jump_rate_mps * dt
   (the paper's geomagnetic-storm concern: a receiver that leaps);
 - `drift`: the same test over the last `drift_window_s`, with its own allowances: a slow
-  walk-away that no single step reveals.
+  walk-away that no single step reveals; and over the last `stride_window_s`, along the travel
+  only, against `stride_base_m` + `stride_motion_frac` * travel while the vehicle moves: what
+  GNSS odometry turns into distance (a receiver that runs ahead, falls behind or stops), caught
+  before the filter follows it past a tree spacing.
 
 Any of these makes GNSS unusable at once; it is used again only after `recover_s` of clean
-fixes (hysteresis; `startup_good_s` at power-on). `OdometrySelector` then picks the first
+fixes (hysteresis; `startup_good_s` at power-on). A clean fix can still make GNSS `suspect`:
+the along-track test over a shorter window (`suspect_window_s`) with tighter allowances. It
+costs no recovery wait: GNSS is passed over for `suspect_hold_s` and used again as soon as it
+agrees with the wheels; it catches a receiver that runs ahead within a second, long before the
+filter follows it past a tree, at the price of short spells on the next source when the wheels
+slip or the receiver wanders. `OdometrySelector` then picks the first
 usable source of a preference list (default gnss, wheel_imu, visual, wheel) and reports which
 one is in use and why. The filter keeps running across a switch: only the increments' source
 (and their motion noise) changes. Pure logic, no threads, one clock (the fixes' receipt_s).
@@ -41,6 +50,7 @@ _key = tomlschema.key
 
 OK = "ok"
 RECOVERING = "recovering"
+SUSPECT = "suspect"
 PROBLEMS = ("no_fix", "garbage", "poor", "stale", "frozen", "jump", "drift")
 
 
@@ -65,8 +75,23 @@ class GnssHealthSettings:
     drift_motion_frac: float = _key(0.12, lo=0.0, hi=2.0,
                                     doc="drift test: plus this fraction of the odometry's travel (heading bias, slip)")
     frozen_epsilon_m: float = _key(0.005, unit="m", lo=0.0, hi=1.0, doc="fixes closer than this count as the same")
-    frozen_min_motion_m: float = _key(0.5, unit="m", lo=0.01, hi=100.0,
-                                      doc="the same position while the wheels moved this far: frozen")
+    frozen_min_motion_m: float = _key(0.2, unit="m", lo=0.01, hi=100.0,
+                                      doc="the same position while the vehicle moved this far: frozen")
+    stride_window_s: float = _key(4.0, unit="s", lo=0.5, hi=60.0,
+                                  doc="along-track test: the window (what GNSS odometry turns into distance)")
+    stride_base_m: float = _key(0.35, unit="m", lo=0.01, hi=100.0,
+                                doc="along-track test: allowed disagreement with the odometry's travel "
+                                    "(a wheel slip burst, the receiver's own wander)")
+    stride_motion_frac: float = _key(0.1, lo=0.0, hi=2.0,
+                                     doc="along-track test: plus this fraction of the travel (wheel scale error)")
+    stride_min_travel_m: float = _key(0.3, unit="m", lo=0.0, hi=100.0,
+                                      doc="along-track test: only while the odometry travelled this far in the window")
+    suspect_window_s: float = _key(1.5, unit="s", lo=0.2, hi=60.0,
+                                   doc="suspect test: the along-track test over this shorter window")
+    suspect_base_m: float = _key(0.15, unit="m", lo=0.01, hi=100.0, doc="suspect test: allowed disagreement")
+    suspect_motion_frac: float = _key(0.1, lo=0.0, hi=2.0, doc="suspect test: plus this fraction of the travel")
+    suspect_hold_s: float = _key(1.0, unit="s", lo=0.0, hi=60.0,
+                                 doc="a suspect fix passes GNSS over for this long (no recovery wait)")
     recover_s: float = _key(10.0, unit="s", lo=0.0, hi=3600.0,
                             doc="clean fixes for this long after a fault before GNSS is used again")
     startup_good_s: float = _key(2.0, unit="s", lo=0.0, hi=3600.0,
@@ -126,14 +151,14 @@ class _Track:
         self.keep_s = keep_s
         self.t: list[float] = []
         self.xys: list[tuple[float, float, float]] = []
-        self.has_heading = True
+        self.headless_until_s = -math.inf  # the end of the newest motion that came without a heading
 
     def add(self, t_s: float, distance_m: float, heading_rad: float | None) -> None:
         if not self.t:
             self.t.append(float(t_s))
             self.xys.append((0.0, 0.0, 0.0))
         if heading_rad is None or not math.isfinite(heading_rad):
-            self.has_heading = False
+            self.headless_until_s = max(self.headless_until_s, float(t_s))
             heading_rad = 0.0
         d = float(distance_m) if math.isfinite(distance_m) else 0.0
         t_s = max(float(t_s), self.t[-1])
@@ -147,6 +172,11 @@ class _Track:
     @property
     def start_s(self) -> float:
         return self.t[0] if self.t else math.inf
+
+    def has_heading(self, t0_s: float) -> bool:
+        """Every motion since `t0_s` came with a heading (an IMU that was missing or stuck leaves
+        the track's direction unknown for that stretch: only its length compares then)."""
+        return self.headless_until_s <= t0_s
 
     def at(self, t_s: float) -> tuple[float, float, float] | None:
         """(x, y, path length) at a time, interpolated; None before the first sample."""
@@ -181,7 +211,11 @@ class GnssHealth:
         self.state = "no_fix"
         self.detail = "no fix yet"
         self.last: FixVerdict | None = None
+        self.suspect_until_s = -math.inf
+        self.suspect_detail = ""
+        self.suspects = 0  # clean fixes that made GNSS suspect
         self.counts = {p: 0 for p in PROBLEMS}
+        self.faults: deque[tuple[float, str, str]] = deque(maxlen=32)  # (t, problem, detail) as each fault began
         self.fixes = 0
 
     # -- inputs -------------------------------------------------------------------------------
@@ -202,8 +236,20 @@ class GnssHealth:
             if self.good_since_s is None:
                 self.good_since_s = t
             self.state, self.detail = OK, verdict.detail
+            st = self.settings
+            along = self._along(verdict.xy_m, t, st.suspect_window_s) if verdict.xy_m is not None else None
+            if along is not None:
+                res, travel, span = along
+                lim = st.suspect_base_m + st.suspect_motion_frac * travel
+                if res > lim:
+                    self.suspect_until_s = t + st.suspect_hold_s
+                    self.suspects += 1
+                    self.suspect_detail = (f"{res:.2f} m along the travel from the odometry's {travel:.2f} m over "
+                                           f"{span:.1f} s (suspect above {lim:.2f} m)")
         else:
             self.counts[verdict.problem] += 1
+            if self.state != verdict.problem:
+                self.faults.append((t, verdict.problem, verdict.detail))
             self.good_since_s = None
             self.ever_faulted = True
             self.state, self.detail = verdict.problem, verdict.detail
@@ -218,6 +264,7 @@ class GnssHealth:
         if silent > self.settings.fix_timeout_s and self.state != "no_fix":
             self.state, self.detail = "no_fix", f"no fix for {silent:.1f} s (unplugged, or no sentences that parse)"
             self.counts["no_fix"] += 1
+            self.faults.append((now_s, "no_fix", self.detail))
             self.good_since_s = None
             self.ever_faulted = True
             self._frozen_since = None
@@ -226,7 +273,7 @@ class GnssHealth:
     def usable(self, now_s: float) -> bool:
         """GNSS may feed the filter: clean fixes for long enough and not timed out."""
         self.check(now_s)
-        if self.state != OK or self.good_since_s is None:
+        if self.state != OK or self.good_since_s is None or now_s < self.suspect_until_s:
             return False
         need = self.settings.recover_s if self.ever_faulted else self.settings.startup_good_s
         return now_s - self.good_since_s >= need - 1e-9
@@ -235,6 +282,8 @@ class GnssHealth:
         """(state, detail): OK, RECOVERING (clean but not yet long enough) or the problem."""
         if self.usable(now_s):
             return OK, self.detail
+        if self.state == OK and now_s < self.suspect_until_s:
+            return SUSPECT, self.suspect_detail
         if self.state == OK:
             need = self.settings.recover_s if self.ever_faulted else self.settings.startup_good_s
             return RECOVERING, f"clean for {now_s - self.good_since_s:.1f} s of {need:g} s"
@@ -273,27 +322,39 @@ class GnssHealth:
             if self._frozen_since is None:
                 self._frozen_since = prev[0]
             # Frozen while standing for longer than the track keeps: count from its start.
-            moved = self._motion_between(max(self._frozen_since, self._track.start_s), t)
-            if moved is not None and moved[2] >= st.frozen_min_motion_m:
+            since = max(self._frozen_since, self._track.start_s)
+            moved = self._motion_between(since, t)
+            # the displacement, not the path: wheel noise adds up to a path while standing
+            moved_m = None if moved is None else (math.hypot(moved[0], moved[1]) if self._track.has_heading(since)
+                                                  else moved[2])
+            if moved_m is not None and moved_m >= st.frozen_min_motion_m:
                 return FixVerdict(t, "frozen", f"position unchanged since {t - self._frozen_since:.1f} s ago while "
-                                  f"the wheels moved {moved[2]:.2f} m", xy)
+                                  f"the wheels moved {moved_m:.2f} m", xy)
         else:
             self._frozen_since = None
         # jump: this step against the odometry's
         odo = self._motion_between(prev[0], t)
         if odo is not None:
             dt = t - prev[0]
-            res = self._residual(xy[0] - prev[1], xy[1] - prev[2], odo)
+            res = self._residual(xy[0] - prev[1], xy[1] - prev[2], odo, prev[0])
             lim = st.jump_base_m + st.jump_per_hdop_m * hdop + st.jump_motion_frac * odo[2] + st.jump_rate_mps * dt
             if res > lim:
                 return FixVerdict(t, "jump", f"moved {step:.2f} m in {dt:.2f} s, the odometry {odo[2]:.2f} m: "
                                   f"{res:.2f} m apart (limit {lim:.2f} m)", xy, res, lim)
+        # stride: the distance along the travel over a short window (what GNSS odometry uses)
+        along = self._along(xy, t, st.stride_window_s)
+        if along is not None:
+            res, travel, span = along
+            lim = st.stride_base_m + st.stride_motion_frac * travel
+            if res > lim:
+                return FixVerdict(t, "drift", f"{res:.2f} m along the travel from the odometry's "
+                                  f"{travel:.2f} m over {span:.1f} s (limit {lim:.2f} m)", xy, res, lim)
         # drift: the same over the window
-        old = self._window_start(t)
+        old = self._window_start(t, st.drift_window_s)
         if old is not None:
             odo_w = self._motion_between(old[0], t)
             if odo_w is not None:
-                res = self._residual(xy[0] - old[1], xy[1] - old[2], odo_w)
+                res = self._residual(xy[0] - old[1], xy[1] - old[2], odo_w, old[0])
                 lim = (st.drift_base_m + st.drift_per_hdop_m * max(hdop, old[3])
                        + st.drift_motion_frac * odo_w[2])
                 if res > lim:
@@ -302,20 +363,37 @@ class GnssHealth:
                                       f"({res / span:.2f} m/s; limit {lim:.2f} m)", xy, res, lim)
         return FixVerdict(t, None, "consistent with the odometry", xy)
 
+    def _along(self, xy: tuple[float, float], t: float, window_s: float) -> tuple[float, float, float] | None:
+        """(|GNSS along the travel - the odometry's|, the odometry's travel, span) over the last
+        `window_s`; None while the window is not covered or the vehicle moved under
+        `stride_min_travel_m` in it."""
+        old = self._window_start(t, window_s)
+        if old is None:
+            return None
+        odo = self._motion_between(old[0], t)
+        if odo is None or odo[2] < self.settings.stride_min_travel_m * window_s / self.settings.stride_window_s:
+            return None
+        gx, gy = xy[0] - old[1], xy[1] - old[2]
+        chord = math.hypot(odo[0], odo[1])
+        if self._track.has_heading(old[0]) and chord > 1e-6:
+            res = abs((gx * odo[0] + gy * odo[1]) / chord - chord)
+        else:
+            res = abs(math.hypot(gx, gy) - odo[2])
+        return res, odo[2], t - old[0]
+
     def _motion_between(self, t0: float, t1: float) -> tuple[float, float, float] | None:
         a, b = self._track.at(t0), self._track.at(t1)
         if a is None or b is None:
             return None
         return b[0] - a[0], b[1] - a[1], b[2] - a[2]
 
-    def _residual(self, gx: float, gy: float, odo: tuple[float, float, float]) -> float:
-        if self._track.has_heading:
+    def _residual(self, gx: float, gy: float, odo: tuple[float, float, float], t0_s: float) -> float:
+        if self._track.has_heading(t0_s):
             return math.hypot(gx - odo[0], gy - odo[1])
         return abs(math.hypot(gx, gy) - odo[2])  # without a heading only the distances compare
 
-    def _window_start(self, t: float):
-        """The oldest positioned fix within the drift window, if the window is nearly covered."""
-        w = self.settings.drift_window_s
+    def _window_start(self, t: float, w: float):
+        """The oldest positioned fix within a window of `w` s, if the window is nearly covered."""
         for entry in self._hist:
             if entry[0] >= t - w - 1e-9:
                 return entry if t - entry[0] >= 0.8 * w else None

@@ -8,7 +8,11 @@
 - File: `RotatingFileHandler` in `directory` (`max_file_mb` per file, `backup_count` old files:
   seetree.log, seetree.log.1, ...), UTC timestamps with milliseconds, the thread name.
   A directory that cannot be written does not stop the appliance: the file log is off and
-  `handle.file_error` (and a warning on stderr) says why.
+  `handle.file_error` (and a warning on stderr) says why. A write that fails later (disk full,
+  read-only, quota) loses that line only: no traceback, one line on stderr when it starts and
+  one when the file can be written again (with the count of lines lost), and what the file
+  already holds stays as it is. `handle.inject_disk_fault(errno.ENOSPC)` makes the file's
+  writes fail so, until `inject_disk_fault(None)` (the fault suite).
 - stderr: under systemd (`JOURNAL_STREAM` names stderr's device:inode, as systemd sets it) each
   line starts with a syslog priority prefix `<3>`..`<7>` that journald turns into the entry's
   priority, and carries no timestamp (journald adds its own). Elsewhere: timestamp, level, logger.
@@ -19,6 +23,8 @@
 
 from __future__ import annotations
 
+import errno
+import io
 import json
 import logging
 import logging.handlers
@@ -116,6 +122,78 @@ def under_journald(stream: TextIO, env: Mapping[str, str] | None = None) -> bool
     return st.st_dev == dev and st.st_ino == ino
 
 
+# -- the file handler ------------------------------------------------------------------------------
+class _FaultableFile(io.FileIO):
+    """The log file at the OS boundary: its writes fail with the injected errno, as a full disk's do."""
+
+    fault: int | None = None
+
+    def write(self, b) -> int:
+        code = self.fault
+        if code is not None:
+            raise OSError(code, os.strerror(code), self.name)
+        return super().write(b)
+
+
+class SafeRotatingFileHandler(logging.handlers.RotatingFileHandler):
+    """A RotatingFileHandler that survives a failing disk: a line it cannot write is counted and
+    lost (logging's default prints a traceback per line to stderr), the file keeps what it had,
+    and writing resumes when the disk works again."""
+
+    def __init__(self, *args, stderr: TextIO | None = None, **kwargs) -> None:
+        self.fault: int | None = None
+        self.write_errors = 0  # lines not written, in all
+        self.last_write_error = ""
+        self._failing = 0  # lines lost in the current failure, 0 while the file is fine
+        self._stderr = stderr
+        super().__init__(*args, **kwargs)
+
+    def _open(self):
+        raw = _FaultableFile(self.baseFilename, "a")
+        raw.fault = self.fault
+        return io.TextIOWrapper(io.BufferedWriter(raw), encoding=self.encoding or "utf-8", errors=self.errors)
+
+    def inject_disk_fault(self, code: int | None) -> None:
+        self.fault = code
+        stream = self.stream
+        raw = getattr(getattr(stream, "buffer", None), "raw", None)
+        if isinstance(raw, _FaultableFile):
+            raw.fault = code
+
+    def emit(self, record: logging.LogRecord) -> None:
+        super().emit(record)
+        if self._failing and self.stream is not None:
+            try:
+                self.stream.flush()
+            except OSError:
+                return
+            self._say(f"log file {self.baseFilename}: writable again; {self._failing} line(s) were lost")
+            self._failing = 0
+
+    def handleError(self, record: logging.LogRecord) -> None:
+        exc = sys.exc_info()[1]
+        if not isinstance(exc, OSError):
+            super().handleError(record)  # a formatting bug: logging's own report
+            return
+        self.write_errors += 1
+        self._failing += 1
+        text = exc.strerror or str(exc)
+        if exc.errno is not None:
+            text += f" [{errno.errorcode.get(exc.errno, exc.errno)}]"
+        if self._failing == 1:
+            self._say(f"log file {self.baseFilename}: cannot write ({text}); lines are lost until it can "
+                      f"(stderr and the journal go on)")
+        self.last_write_error = text
+
+    def _say(self, line: str) -> None:
+        stream = self._stderr if self._stderr is not None else sys.stderr
+        try:
+            stream.write(f"seetree: {line}\n")
+            stream.flush()
+        except (OSError, ValueError):  # stderr gone too: nothing more to do
+            pass
+
+
 # -- setup -----------------------------------------------------------------------------------------
 @dataclass
 class LoggingHandle:
@@ -125,6 +203,22 @@ class LoggingHandle:
     log_path: Path | None
     console: str  # "journald", "plain" or "off"
     file_error: str = ""
+
+    @property
+    def file_handler(self) -> SafeRotatingFileHandler | None:
+        return next((h for h in self.handlers if isinstance(h, SafeRotatingFileHandler)), None)
+
+    @property
+    def file_write_errors(self) -> int:
+        """Lines the log file could not take (a failing disk), since setup."""
+        h = self.file_handler
+        return h.write_errors if h is not None else 0
+
+    def inject_disk_fault(self, code: int | None) -> None:
+        """Fault injection: the log file's writes fail with errno `code` until None."""
+        h = self.file_handler
+        if h is not None:
+            h.inject_disk_fault(code)
 
     def close(self) -> None:
         root = logging.getLogger()
@@ -161,8 +255,8 @@ def setup_logging(settings: LoggingSettings | None = None, *, stream: TextIO | N
         path = Path(settings.directory) / settings.file_name
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            fh = logging.handlers.RotatingFileHandler(path, maxBytes=max(1, int(settings.max_file_mb * (1 << 20))),
-                                                      backupCount=settings.backup_count, encoding="utf-8")
+            fh = SafeRotatingFileHandler(path, maxBytes=max(1, int(settings.max_file_mb * (1 << 20))),
+                                         backupCount=settings.backup_count, encoding="utf-8", stderr=stream)
         except OSError as exc:
             file_error = (f"log file {path}: cannot write it ({exc.strerror or exc}); logging to stderr only. "
                           f"Give the service user write access or set logging.directory")

@@ -20,6 +20,22 @@ GNSS odometry, `GnssHealth` watches every fix and `OdometrySelector` falls back 
 source while GNSS is unhealthy. Commands from other threads (reset, a new start area,
 another odometry source) go through `commands` and are applied here, between frames.
 
+Odometry faults. The chosen source's increment is used only when its sensors have data for the
+frame's interval; otherwise the first source of BRIDGE_ORDER that has is used (a stalled
+source is bridged, not dropped). The IMU counts as having data only when it is fresh (a report
+within IMU_FRESH_S of the frame), has been so since the interval began, and is not stuck
+(`ImuWatch`: the same quaternion, bit for bit, for IMU_FROZEN_S while the wheels moved
+IMU_FROZEN_MIN_TRAVEL_M: a real sensor on a moving vehicle never repeats itself); without it the
+heading change comes from the wheels and no IMU heading weighs the particles. With GNSS as the
+configured source, `OdometrySelector` (GnssHealth) decides whether GNSS may be used, however it
+became the configured source (the config, or the display).
+
+No usable camera frame for DR_AFTER_S (unplugged, stalled, damaged or blind frames, which give
+no observations) does not silence the loop: every DR_PERIOD_S it publishes the last estimate
+carried forward on odometry (dead reckoning, state "degraded", the spread widened), from a
+copy of the samples that the filter never sees, so `seetree replay` still repeats the filter's
+steps exactly. The next frame steps the filter over the whole gap.
+
 `record` (the recorder) receives every `TrunkObservations` the loop consumes and a
 `FilterEvent` for every (re)initialisation and reset, with the seed of the new filter's
 generator (drawn from `filter_seed`): with the sensor samples, what replay needs.
@@ -27,6 +43,7 @@ generator (drawn from `filter_seed`): with the sensor samples, what replay needs
 
 from __future__ import annotations
 
+import collections
 import heapq
 import json
 import logging
@@ -60,6 +77,58 @@ SAMPLE_ORDER = {"imu": 0, "wheel": 1, "gnss": 2}
 # frame that arrives later than this after its samples is a stalled pipeline.
 PENDING_LIMIT_S = 2.0
 PARTICLE_SAMPLE = 500  # particles in each published snapshot (for the display)
+IMU_FRESH_S = 0.3  # the newest IMU report at a frame's end older than this: no IMU for the frame
+IMU_FROZEN_S = 0.5  # the same quaternion this long ...
+IMU_FROZEN_MIN_TRAVEL_M = 0.2  # ... while the wheels moved this far: the IMU's fusion is stuck
+DR_AFTER_S = 0.5  # no frame stepped for this long: publish dead-reckoned estimates ...
+DR_PERIOD_S = 0.1  # ... this often
+DR_SD_FRAC = 0.05  # dead reckoning widens the spread by this fraction of the distance ...
+DR_SD_M_PER_SQRT_S = 0.02  # ... and this per square root of a second
+
+
+class ImuWatch:
+    """Whether the IMU's heading may be used for an interval: fresh since the interval began, and
+    not stuck. Fed in receipt order (IMU reports and wheel travel): the same verdicts in replay."""
+
+    def __init__(self) -> None:
+        self.last_s: float | None = None  # receipt of the newest report
+        self.usable_since_s: float | None = None  # receipt from which its heading is good (again)
+        self.frozen = False
+        self.frozen_count = 0
+        self.travel_m = 0.0  # wheel travel so far (|distance|)
+        self._quat = None
+        self._same_since_s = 0.0
+        self._travel_at_same = 0.0
+
+    def on_wheel(self, distance_m: float) -> None:
+        self.travel_m += abs(distance_m)
+
+    def on_imu(self, t_s: float, quaternion) -> str | None:
+        """Take one report (`quaternion`: what it reports, compared for equality); a message when
+        it turns stuck or comes back."""
+        message = None
+        if self.last_s is None or t_s - self.last_s > IMU_FRESH_S:  # first report, or back after a gap
+            self.usable_since_s = t_s
+        if quaternion != self._quat:
+            if self.frozen:
+                self.frozen = False
+                self.usable_since_s = t_s
+                message = (f"the IMU's rotation changes again after {t_s - self._same_since_s:.1f} s: "
+                           "using its heading again")
+            self._quat, self._same_since_s, self._travel_at_same = quaternion, t_s, self.travel_m
+        elif (not self.frozen and t_s - self._same_since_s >= IMU_FROZEN_S
+              and self.travel_m - self._travel_at_same >= IMU_FROZEN_MIN_TRAVEL_M):
+            self.frozen = True
+            self.frozen_count += 1
+            message = (f"the IMU reports the same rotation for {t_s - self._same_since_s:.1f} s while the wheels "
+                       f"moved {self.travel_m - self._travel_at_same:.2f} m: its fusion is stuck; heading "
+                       "changes from the wheels until it moves again")
+        self.last_s = t_s
+        return message
+
+    def usable(self, t0_s: float, t1_s: float) -> bool:
+        return (not self.frozen and self.last_s is not None and self.last_s >= t1_s - IMU_FRESH_S
+                and self.usable_since_s is not None and self.usable_since_s <= t0_s)
 
 
 @dataclass
@@ -112,6 +181,15 @@ class FilterOwner:
         self.paused = False  # the display's "stop": frames are not stepped until "resume"
         self._last_speed_mps = 0.0
         self._bridging: str | None = None
+        self.imu = ImuWatch()
+        # the source each step's increment came from, when it changed: (frame time, source, why)
+        self.increment_sources: collections.deque = collections.deque(maxlen=64)
+        self._step_source: str | None = None
+        # dead reckoning while no frame comes (module docstring): its own copy of the samples
+        self._dr_odometry = LiveOdometry()
+        self._dr: dict[str, Any] | None = None  # the pose carried forward, from the last step's estimate
+        self._dr_published_s = -math.inf
+        self.dead_reckoned = 0  # snapshots published from dead reckoning
         # sources the loop may bridge a stalled one with (their sensors are on)
         have = set(sensor_queues) | {"camera"}
         self.bridge_sources = tuple(s for s, needs in BRIDGE_NEEDS.items() if all(n in have for n in needs))
@@ -164,6 +242,8 @@ class FilterOwner:
                     self._apply_samples_until(self._clock() - PENDING_LIMIT_S)
                     if self.pf is None:
                         self._publish(None)  # still waiting: the status says so
+                    else:
+                        self._dead_reckon(self._clock())
                     continue
                 for o in [obs] + self.observations.drain():
                     self._drain_sensors()
@@ -209,6 +289,11 @@ class FilterOwner:
                 self.add_sample(name, s)
 
     def add_sample(self, name: str, sample: Any) -> None:
+        dr = self._dr_odometry  # every sample at once (dead reckoning); the filter's wait in the heap
+        if name == "imu":
+            dr.add_imu(sample.receipt_s, sample.heading_map_rad)
+        elif name == "wheel":
+            dr.add_wheel(sample.receipt_s, sample.speed_mps, sample.yaw_rate_rps)
         self._pending_n += 1
         heapq.heappush(self._pending, (float(sample.receipt_s), SAMPLE_ORDER[name], self._pending_n, name, sample))
 
@@ -224,11 +309,16 @@ class FilterOwner:
             if name == "imu":
                 self.odometry.add_imu(s.receipt_s, s.heading_map_rad)
                 self.last_imu = s
+                message = self.imu.on_imu(s.receipt_s, (s.quaternion_ijkr, s.heading_map_rad))
+                if message:
+                    logger.warning("%s", message)
             elif name == "wheel":
                 self.odometry.add_wheel(s.receipt_s, s.speed_mps, s.yaw_rate_rps)
-                if health is not None and self._last_wheel_s is not None:
-                    health.on_motion(s.receipt_s, s.speed_mps * (s.receipt_s - self._last_wheel_s),
-                                     self.odometry.imu_heading_at(s.receipt_s))
+                if self._last_wheel_s is not None:
+                    step_m = s.speed_mps * (s.receipt_s - self._last_wheel_s)
+                    self.imu.on_wheel(step_m)
+                    if health is not None:
+                        health.on_motion(s.receipt_s, step_m, self._imu_heading(s.receipt_s))
                 self._last_wheel_s = s.receipt_s
             else:
                 if health is not None:
@@ -276,7 +366,7 @@ class FilterOwner:
         if self.first_fix is None and sup.gnss_enabled and t - self._first_frame_s < sup.first_fix_wait_s:
             return False
         checkpoint = sup.checkpointer.read() if sup.checkpointer is not None else None
-        heading = self.odometry.imu_heading_at(t)
+        heading = self._imu_heading(t)
         d = choose_start(checkpoint, self.first_fix, None, self.map, sup.startup, heading)
         self._initialize(d.area, d.reason, d.n_particles, d.is_global, d.source, frame=obs)
         self.started_from = d.source
@@ -290,7 +380,7 @@ class FilterOwner:
         est = self.pf.estimate() if self.pf is not None else None
         d = recovery_start(self.map, self.supervision.startup, verdict,
                            (est.x_m, est.y_m) if est is not None else None, self.started_from,
-                           lost.travel_since_start_m, self.odometry.imu_heading_at(obs.receipt_s))
+                           lost.travel_since_start_m, self._imu_heading(obs.receipt_s))
         logger.warning("lost (%s): re-initialising over %s", verdict.reason or verdict.trigger, d.reason)
         self.restarts += 1
         self._initialize(d.area, d.reason, d.n_particles, d.source == "global", d.source, phase="after_frame",
@@ -299,7 +389,7 @@ class FilterOwner:
 
     def _source_now(self, t: float) -> str:
         sel = self.supervision.selector
-        if sel is None:
+        if sel is None or self.configured_source != "gnss":  # GNSS health decides for GNSS only
             return self.configured_source
         decision = sel.select(t)
         if decision.source != self.odometry_source:
@@ -340,12 +430,15 @@ class FilterOwner:
             else:
                 # No source has this interval (a stalled wheel bridge, say): carry on at the last
                 # speed with the IMU's heading change, and widen the cloud for the unknown.
-                dh = self.odometry._imu_dheading(self._last_frame_s, t) if USES_IMU[self.odometry_source] else None
+                dh = None
+                if USES_IMU[self.odometry_source] and self.imu.usable(self._last_frame_s, t):
+                    dh = self.odometry._imu_dheading(self._last_frame_s, t)
                 distance = self._last_speed_mps * dt
                 pf.predict(distance, dh or 0.0, dt, noise=DEFAULT_MOTION_NOISE[self.odometry_source],
                            noise_scale=3.0)
+                self._note_source(t, "none", "no odometry source has data: the last speed")
         self._last_frame_s = t
-        heading = self.odometry.imu_heading_at(t) if USES_IMU[self.odometry_source] else None
+        heading = self._imu_heading(t) if USES_IMU[self.odometry_source] else None
         pf.update(obs.xy_m, obs.width_m, obs.is_post, heading)
         self._after_update(pf, obs, distance)
         sup = self.supervision
@@ -354,6 +447,7 @@ class FilterOwner:
             sup.checkpointer.offer(self.pf.estimate(), self.odometry_source, trusted=trusted)
         self.frames += 1
         status = self._publish(obs)
+        self._dr_restart(status, t)
         self.latency_ms.append((self._clock() - t) * 1e3)
         if len(self.latency_ms) > 5000:
             del self.latency_ms[:2500]
@@ -361,24 +455,85 @@ class FilterOwner:
             self.on_update(status, self)
         return status
 
+    def _imu_heading(self, t: float) -> float | None:
+        """The IMU's map heading at `t` if it may be used then (fresh, not stuck), else None."""
+        return self.odometry.imu_heading_at(t) if self.imu.usable(t, t) else None
+
+    def _has_data(self, source: str, t0: float, t1: float) -> bool:
+        return not USES_IMU[source] or self.imu.usable(t0, t1)
+
     def _increment(self, t0: float, t1: float):
         """(source, increment) for [t0, t1]: the chosen source's, else the first other source that
         has the interval (a stalled source is bridged, not dropped), else (source, None)."""
-        inc = self.odometry.increment(self.odometry_source, t0, t1)
+        inc = self.odometry.increment(self.odometry_source, t0, t1) \
+            if self._has_data(self.odometry_source, t0, t1) else None
         if inc is not None:
+            if self._bridging is not None:
+                logger.info("odometry %s has data again", self.odometry_source)
+                self._bridging = None
+            self._note_source(t1, self.odometry_source, "")
             return self.odometry_source, inc
         for other in BRIDGE_ORDER:
-            if other != self.odometry_source and other in self.bridge_sources:
+            if other != self.odometry_source and other in self.bridge_sources and self._has_data(other, t0, t1):
                 inc = self.odometry.increment(other, t0, t1)
                 if inc is not None:
+                    why = "IMU stuck" if self.imu.frozen and USES_IMU[self.odometry_source] else "no data"
                     if self._bridging != other:
-                        logger.warning("odometry %s has no data for this frame: bridging with %s",
-                                       self.odometry_source, other)
+                        logger.warning("odometry %s has no data for this frame (%s): bridging with %s",
+                                       self.odometry_source, why, other)
                     self._bridging = other
+                    self._note_source(t1, other, f"bridging {self.odometry_source} ({why})")
                     return other, Increment(inc.distance_m, inc.dheading_rad, max(inc.noise_scale, 2.0))
         if self._bridging is not None:
             self._bridging = None
         return self.odometry_source, None
+
+    def _note_source(self, t: float, source: str, why: str) -> None:
+        if source != self._step_source:
+            self._step_source = source
+            self.increment_sources.append((t, source, why))
+
+    # -- dead reckoning while no frame comes -----------------------------------------------------
+    def _dr_restart(self, status: ApplianceStatus, t: float) -> None:
+        """After a step: dead reckoning, if it comes to that, starts from this estimate."""
+        if status.x_m is None:
+            self._dr = None
+            return
+        self._dr = dict(t=t, frame_t=t, x=status.x_m, y=status.y_m, h=status.heading_rad, sd_x=status.sd_x_m,
+                        sd_y=status.sd_y_m, sd_h=status.sd_heading_rad, travel=0.0, status=status)
+
+    def _dead_reckon(self, now: float) -> None:
+        """No frame for DR_AFTER_S: carry the last estimate forward on odometry and publish it."""
+        dr = self._dr
+        if dr is None or self.pf is None or self.paused or now - dr["frame_t"] < DR_AFTER_S \
+                or now - self._dr_published_s < DR_PERIOD_S:
+            return
+        inc = None
+        used = ""
+        for source in dict.fromkeys((self._step_source, self.odometry_source) + BRIDGE_ORDER):
+            if source not in BRIDGE_NEEDS or (source != self.odometry_source and source not in self.bridge_sources):
+                continue
+            if USES_IMU[source] and (self.imu.frozen or self.imu.last_s is None):
+                continue
+            health = self.supervision.gnss_health
+            if source == "gnss" and health is not None and not health.usable(now):
+                continue
+            inc = self._dr_odometry.increment(source, dr["t"], now)
+            if inc is not None:
+                used = source
+                break
+        if inc is None:
+            return
+        d, dh = inc.distance_m, inc.dheading_rad
+        mid = dr["h"] + 0.5 * dh
+        dx, dy = d * math.cos(mid), d * math.sin(mid)
+        grow = DR_SD_FRAC * abs(d) + DR_SD_M_PER_SQRT_S * math.sqrt(max(0.0, now - dr["t"]))
+        dr.update(t=now, x=dr["x"] + dx, y=dr["y"] + dy, h=(dr["h"] + dh + math.pi) % (2 * math.pi) - math.pi,
+                  sd_x=math.hypot(dr["sd_x"], grow), sd_y=math.hypot(dr["sd_y"], grow),
+                  sd_h=math.hypot(dr["sd_h"], 0.5 * abs(dh)), travel=dr["travel"] + abs(d))
+        self._dr_published_s = now
+        self.dead_reckoned += 1
+        self._publish(None, dead_reckoning=(dr, used, now - dr["frame_t"]))
 
     def _after_update(self, pf: ParticleFilter, obs: Any, distance_m: float) -> None:
         """The lost detector: a kidnapped vehicle re-initialises globally (replay: the recorded events)."""
@@ -419,7 +574,7 @@ class FilterOwner:
                                     age is not None and age <= FRESH_LIMIT_S.get(name, 1.0)))
         return tuple(out)
 
-    def _publish(self, obs) -> ApplianceStatus:
+    def _publish(self, obs, dead_reckoning: tuple[dict, str, float] | None = None) -> ApplianceStatus:
         self._seq += 1
         health = self._health()
         pf = self.pf
@@ -433,6 +588,20 @@ class FilterOwner:
             if self.paused:
                 state, message = "paused", "filter stopped from the display"
             particles = ()
+        elif dead_reckoning is not None:
+            dr, used, gap_s = dead_reckoning
+            last = dr["status"]
+            x, y, h = dr["x"], dr["y"], dr["h"]
+            lon, lat = self.map.frame.to_lonlat(x, y)
+            conv = self.map.frame.grid_convergence_rad(float(lon), float(lat))
+            row, tree_id, along = self._place(x, y, h)
+            fields.update(x_m=x, y_m=y, heading_rad=h, sd_x_m=dr["sd_x"], sd_y_m=dr["sd_y"],
+                          sd_heading_rad=dr["sd_h"], lat_deg=float(lat), lon_deg=float(lon),
+                          heading_true_deg=(90.0 - math.degrees(h - conv)) % 360.0, row=row, tree_id=tree_id,
+                          along_row_m=along, converged=last.converged, n_particles=last.n_particles)
+            state = "degraded"
+            message = f"no usable camera frame for {gap_s:.1f} s: dead reckoning on {used} ({dr['travel']:.1f} m)"
+            particles = _moved_particles(last, x, y, h)
         else:
             est = pf.estimate()
             lon, lat = self.map.frame.to_lonlat(est.x_m, est.y_m)
@@ -463,10 +632,34 @@ class FilterOwner:
         self.hub.publish(status)
         return status
 
+    def _place(self, x: float, y: float, heading: float) -> tuple[int | None, int | None, float | None]:
+        """(row, tree id, along the row) of a pose, as the filter's estimate places its own."""
+        pf = self.pf
+        if pf is None or not len(self.map):
+            return None, None, None
+        c, s = math.cos(heading), math.sin(heading)
+        bx = x + c * pf.params.beside_offset_x_m - s * pf.params.beside_offset_y_m
+        by = y + s * pf.params.beside_offset_x_m + c * pf.params.beside_offset_y_m
+        obj = self.map.objects[int(pf.grid.query(np.array([bx]), np.array([by]))[0])]
+        return obj.row, obj.id, float(self.map.row_axes[obj.row].along_m(np.array([[x, y]]))[0])
+
     def latency_summary(self) -> dict:
         lat = np.array(self.latency_ms[-2000:]) if self.latency_ms else np.array([np.nan])
         return {"frames": self.frames, "latency_ms_median": round(float(np.nanmedian(lat)), 1),
                 "latency_ms_p95": round(float(np.nanpercentile(lat, 95)), 1)}
+
+
+def _moved_particles(last: ApplianceStatus, x: float, y: float, h: float) -> tuple:
+    """The last snapshot's particle sample moved with its estimate to (x, y, h)."""
+    if not last.particles_xyh or last.x_m is None:
+        return ()
+    p = np.asarray(last.particles_xyh, float)
+    dh = h - last.heading_rad
+    c, s = math.cos(dh), math.sin(dh)
+    ox, oy = p[:, 0] - last.x_m, p[:, 1] - last.y_m
+    heading = (p[:, 2] + dh + math.pi) % (2 * math.pi) - math.pi
+    moved = np.column_stack([x + c * ox - s * oy, y + s * ox + c * oy, heading])
+    return tuple(map(tuple, moved.round(3).tolist()))
 
 
 def _utc_from_fix(fix) -> float | None:

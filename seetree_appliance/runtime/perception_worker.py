@@ -6,6 +6,14 @@ width pipeline, optionally visual odometry on the same frame, and hands a frozen
 `TrunkObservations` to the owner loop's queue. `on_frame` sees every frame it processes (the
 recorder records those, so that `seetree replay` has the frames the filter saw). The camera mount (lever arm and yaw from the
 config) takes the pipeline's camera-frame positions into the vehicle frame.
+
+A frame the camera cannot see through gives no observations at all, not an empty list: a
+covered, dirty or dark lens (the colour image has almost no contrast) or no depth anywhere.
+"No trunk seen" would be evidence (the filter's negative evidence: no trunk where the map
+has one), and a blind camera has none to give; the filter loop then carries the estimate on
+odometry (runtime/owner.py). Such frames, and frames the pipeline fails on for any reason,
+are counted by reason in `stats()["rejected"]` and logged (each reason once, then a summary
+at most every 10 s); no error in a frame stops the worker.
 """
 
 from __future__ import annotations
@@ -26,6 +34,32 @@ from seetree_appliance.runtime.events import TrunkObservations
 from seetree_appliance.sensors.thread import SampleQueue
 
 logger = logging.getLogger("seetree.perception")
+
+# A blind frame (`blind_reason`). The simulator's scenes span about 145 levels between the 1st
+# and 99th percentile of brightness and have depth on about half the pixels; a hand over the
+# lens or the night leaves a few levels of sensor noise, mud or a cap a flat grey.
+BLIND_CONTRAST_LEVELS = 12.0
+BLIND_MIN_DEPTH_FRAC = 0.01
+REJECT_LOG_EVERY_S = 10.0
+
+
+class BlindFrame(SeeTreeError):
+    """A frame the camera could not see through (no observations, not zero trunks)."""
+
+
+def blind_reason(rgb: np.ndarray, depth_mm: np.ndarray) -> str | None:
+    """Why a frame shows nothing usable (a covered, dirty or dark lens, or no depth), or None."""
+    sub = rgb[::4, ::4]
+    grey = sub.mean(axis=2) if sub.ndim == 3 else sub
+    lo, hi = np.percentile(grey, (1.0, 99.0))
+    if hi - lo < BLIND_CONTRAST_LEVELS:
+        what = "dark" if hi < 40 else "flat"
+        return (f"blind: the colour image is {what} (brightness {lo:.0f} to {hi:.0f} from the 1st to the 99th "
+                f"percentile): the lens is covered or dirty, or it is dark")
+    valid = float(np.count_nonzero(depth_mm[::4, ::4])) / max(1, depth_mm[::4, ::4].size)
+    if valid < BLIND_MIN_DEPTH_FRAC:
+        return f"blind: depth on {valid:.1%} of the image: the stereo lenses are covered, or nothing is in range"
+    return None
 
 
 @dataclass(frozen=True)
@@ -65,6 +99,9 @@ class PerceptionWorker:
         self.skipped = 0  # frames dropped because a newer one was waiting
         self.errors = 0
         self.last_error = ""
+        self.rejected: dict[str, int] = {}  # frames without observations, by reason ("blind", "error")
+        self._rejected_logged = 0
+        self._rejected_logged_s = -float("inf")
         self.ms: list[float] = []
 
     def start(self) -> "PerceptionWorker":
@@ -83,6 +120,7 @@ class PerceptionWorker:
     def stats(self) -> dict:
         ms = self.ms[-200:]
         return {"processed": self.processed, "skipped": self.skipped, "errors": self.errors,
+                "rejected": dict(self.rejected),
                 "ms_median": round(float(np.median(ms)), 1) if ms else None, "last_error": self.last_error}
 
     def _run(self) -> None:
@@ -98,11 +136,28 @@ class PerceptionWorker:
                 self.on_frame(frame)
             try:
                 self.out.put(self.process(frame))
-            except SeeTreeError as exc:  # a bad frame: count it, say why once, go on
+            except BlindFrame as exc:
+                self._reject("blind", frame, str(exc))
+            except SeeTreeError as exc:  # a bad frame: count it, say why, go on
                 self.errors += 1
-                if str(exc) != self.last_error:
-                    logger.warning("perception: %s", exc)
-                self.last_error = str(exc)
+                self._reject("bad frame", frame, str(exc))
+            except Exception as exc:  # a bug or a frame nobody foresaw: this frame only, never the worker
+                self.errors += 1
+                self._reject("error", frame, f"{type(exc).__name__}: {exc}", exc)
+
+    def _reject(self, kind: str, frame: Any, why: str, exc: BaseException | None = None) -> None:
+        """Count a frame without observations; log each reason once, then at most every 10 s."""
+        first = kind not in self.rejected
+        self.rejected[kind] = self.rejected.get(kind, 0) + 1
+        self.last_error = f"frame {getattr(frame, 'frame_number', '?')}: {why}"
+        total = sum(self.rejected.values())
+        now = self._clock()
+        if first or now - self._rejected_logged_s >= REJECT_LOG_EVERY_S:
+            since = total - self._rejected_logged
+            self._rejected_logged, self._rejected_logged_s = total, now
+            logger.warning("perception: no observations from %s%s", self.last_error,
+                           f" ({since} frames without observations since the last report)" if since > 1 else "",
+                           exc_info=exc if exc is not None and first else None)
 
     def _pipeline_for(self, frame):
         from seetree_appliance.perception.width import WidthPipeline, WidthPipelineParams
@@ -130,7 +185,11 @@ class PerceptionWorker:
         return self._pipeline
 
     def process(self, frame) -> TrunkObservations:
+        """The frame's observations; BlindFrame when it shows nothing usable."""
         t0 = self._clock()
+        blind = blind_reason(frame.rgb, frame.depth_mm)
+        if blind is not None:
+            raise BlindFrame(blind)
         pipeline = self._pipeline_for(frame)
         result = pipeline.run(frame.rgb, frame.depth_mm, source=f"camera frame {frame.frame_number}")
         self.latest = (frame, result)  # for the display's camera picture (read-only references)

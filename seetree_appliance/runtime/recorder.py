@@ -21,7 +21,11 @@ written chunk by chunk straight to the kernel (a chunk at least every `flush_s`,
 a leftover `.part` into a closed `.mcap` (`recover_segment`). The quota (`max_total_mb`) deletes
 the oldest segments first; disk full, read-only, permission and I/O errors put the recorder
 into the `degraded` state with a message saying what to do, and it retries with backoff.
-Nothing already closed is touched by a failure.
+Nothing already closed is touched by a failure; messages that were in the open chunk when a
+write failed never reached the disk and are counted in `dropped_degraded`, not in `messages`.
+`inject_disk_fault(errno.ENOSPC)` (EROFS, EDQUOT, ...) makes every segment open, write and
+fsync fail with that error until `inject_disk_fault(None)`: the fault suite's full, read-only
+or over-quota disk.
 """
 
 from __future__ import annotations
@@ -175,7 +179,9 @@ class _Encoder:
         msgtype = ROLES[kind][1]
         out = [(kind, self._cdr(to_msg(msgtype, obj)))]
         if self.views and kind == "gnss":
-            out.append(("gnss_fix", self._cdr(self._navsat(log_ns, "gnss_link", obj.fix_quality, obj.lat_deg,
+            # one view topic for every receiver; the frame id tells them apart on Foxglove's Map panel
+            frame_id = "gnss_link" if obj.receiver == "gnss" else f"{obj.receiver}_link"
+            out.append(("gnss_fix", self._cdr(self._navsat(log_ns, frame_id, obj.fix_quality, obj.lat_deg,
                                                             obj.lon_deg, obj.altitude_m, obj.lon_sd_m,
                                                             obj.lat_sd_m))))
         elif self.views and kind == "status":
@@ -230,11 +236,14 @@ class _CountingFile:
     """What the mcap Writer writes to: every write goes straight to the kernel (no user-space
     buffer that kill -9 would lose); counts the bytes."""
 
-    def __init__(self, raw) -> None:
+    def __init__(self, raw, check: Callable[[], None] | None = None) -> None:
         self.raw = raw
         self.position = 0
+        self.check = check  # raises the injected disk fault, if any (Recorder.inject_disk_fault)
 
     def write(self, data) -> int:
+        if self.check is not None:
+            self.check()
         view = memoryview(data)
         done = 0
         while done < len(view):
@@ -252,6 +261,8 @@ class _CountingFile:
         pass
 
     def fsync(self) -> None:
+        if self.check is not None:
+            self.check()
         os.fsync(self.raw.fileno())
 
     def close(self) -> None:
@@ -263,12 +274,14 @@ def _open_file(path: Path):
 
 
 class _Segment:
-    def __init__(self, part_path: Path, raw, settings: RecordingSettings, metadata: dict[str, str]) -> None:
+    def __init__(self, part_path: Path, raw, settings: RecordingSettings, metadata: dict[str, str],
+                 check: Callable[[], None] | None = None) -> None:
         from mcap.writer import CompressionType, Writer
 
         self.part_path = part_path
         self.final_path = part_path.with_name(part_path.name[: -len(".part")])
-        self.file = _CountingFile(raw)
+        self.file = _CountingFile(raw, check)
+        self.pending_kinds: dict[str, int] = {}  # messages in the chunk not yet written, by kind
         compression = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD,
                        "none": CompressionType.NONE}[settings.compression]
         self.writer = Writer(self.file, chunk_size=int(settings.chunk_kb) * 1024, compression=compression)
@@ -309,6 +322,7 @@ class _Segment:
     def flush(self) -> None:
         self.writer.flush()
         self.pending_bytes = 0
+        self.pending_kinds = {}
 
     def close(self) -> Path:
         """Summary + footer, fsync, rename to .mcap, fsync the directory."""
@@ -521,6 +535,7 @@ class Recorder:
         self._abandoned: list[Path] = []  # .part files left by a write failure, recovered once writing works
         self._drops_logged: dict[str, int] = dict.fromkeys(COUNTED_KINDS, 0)
         self._drops_logged_ns = 0
+        self._disk_fault: int | None = None  # inject_disk_fault
 
     # -- control ----------------------------------------------------------------------------------
     def start(self) -> Recorder:
@@ -572,6 +587,23 @@ class Recorder:
             self._cond.notify()
 
     __call__ = record
+
+    def inject_disk_fault(self, code: int | None) -> None:
+        """Fault injection (the fault suite): while `code` (an errno: ENOSPC, EROFS, EDQUOT, EIO) is
+        set, every open, write and fsync of a segment fails with it, and ENOSPC or EDQUOT also
+        leave no free space; None: the disk works again (the next retry records again)."""
+        with self._cond:
+            self._disk_fault = int(code) if code is not None else None
+
+    def _check_disk_fault(self, path: Path | None = None) -> None:
+        code = self._disk_fault
+        if code is not None:
+            raise OSError(code, os.strerror(code), str(path or self.directory))
+
+    def _free_now(self) -> int:
+        if self._disk_fault in (errno.ENOSPC, errno.EDQUOT):
+            return 0
+        return self._free_bytes(self.directory)
 
     def wait_ready(self, timeout_s: float = 5.0) -> bool:
         """True once start-up is over: leftovers recovered and the first segment open (or the
@@ -770,7 +802,7 @@ class Recorder:
         self._retry_at_ns = None
         s = self.settings
         try:
-            free = self._free_bytes(self.directory)
+            free = self._free_now()
         except OSError as exc:
             self._fail(exc, f"checking free space in {self.directory}")
             return
@@ -792,9 +824,10 @@ class Recorder:
         raw = None
         try:
             self.directory.mkdir(parents=True, exist_ok=True)  # e.g. removed or remounted since
+            self._check_disk_fault(part)
             raw = self._opener(part)
             self._next_seq = seq + 1
-            segment = _Segment(part, raw, s, meta)
+            segment = _Segment(part, raw, s, meta, self._check_disk_fault)
         except ImportError as exc:  # the mcap package (or its compressor) is not installed
             if raw is not None:
                 raw.close()
@@ -808,6 +841,8 @@ class Recorder:
                     raw.close()
                 except OSError:
                     pass
+                # created but its header failed (a full disk): closed or removed once writing works
+                self._abandoned.append(part)
             self._fail(exc, f"opening {part.name}")
             return
         with self._cond:
@@ -840,6 +875,9 @@ class Recorder:
             self._abandoned.append(seg.part_path)
             with self._cond:
                 self._segment = None
+                for kind, n in seg.pending_kinds.items():  # in the chunk that never reached the disk
+                    self._counts["messages"][kind] -= n
+                    self._counts["dropped_degraded"][kind] += n
         message = describe_os_error(exc, action, self.directory)
         with self._cond:
             self._errors += 1
@@ -878,6 +916,10 @@ class Recorder:
             with self._cond:
                 self._counts["messages"][kind] += 1
                 self._bytes_written += seg.file.position - before
+            if seg.file.position != before:  # a chunk went out, this message in it
+                seg.pending_kinds = {}
+            else:
+                seg.pending_kinds[kind] = seg.pending_kinds.get(kind, 0) + 1
         finally:
             with self._cond:
                 self._done_seq = max(self._done_seq, seq)
@@ -952,7 +994,7 @@ class Recorder:
     def _check_space(self) -> None:
         self._enforce_quota(reserve=0)
         try:
-            free = self._free_bytes(self.directory)
+            free = self._free_now()
         except OSError:
             return
         if free < self.settings.min_free_mb * MIB and self._segment is not None:

@@ -56,8 +56,8 @@ class WatchdogConfig:
 
     loop_stale_s: float = _key(3.0, unit="s", lo=0.05, hi=60.0,
                                doc="filter loop heartbeat older than this = hung: stop pinging")
-    required_sensors: str = _key("camera,imu", doc="comma-separated sensors that must be fresh for "
-                                                   "the pings (camera, gnss, imu, wheel); empty: none")
+    required_sensors: str = _key("camera", doc="comma-separated sensors that must be fresh for "
+                                               "the pings (camera, gnss, imu, wheel); empty: none")
     camera_max_age_s: float = _key(2.0, unit="s", lo=0.05, hi=120.0,
                                    doc="newest camera frame older than this = stale (if required)")
     gnss_max_age_s: float = _key(5.0, unit="s", lo=0.05, hi=120.0,

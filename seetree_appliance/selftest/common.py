@@ -7,7 +7,11 @@ Two kinds of scenario:
   config on the long serpentine drive). `inject(ctx)` starts it, it is held `hold_s`, `lift(ctx)`
   ends it, and `verdict(ctx)` (optional) returns what the scenario itself found wrong (a 500 from
   the status port, a file left half-written), or None. Survival, localization and data loss are
-  measured the same way for all of them (`seetree_appliance.selftest.faults`).
+  measured the same way for all of them (`seetree_appliance.selftest.faults`). `odometry`
+  (optional) runs it with that odometry source configured, as the display would switch it (the
+  suite waits until the source is in use before the fault, and switches back after);
+  `before_start` (optional) is applied to the appliance before it starts (a device that does not
+  answer at power-on), and such scenarios run first.
 - `StandaloneScenario`: one that needs its own process or none, such as kill -9, a restart from
   the checkpoint or a malformed map. `run(ctx)` returns the `ScenarioResult` itself.
 """
@@ -63,6 +67,7 @@ class FaultContext:
     emit: Callable[[str], None] = print
     app: Any = None
     watch: "Watch | None" = None
+    logs: Any = None  # the runtime.logs.LoggingHandle of the live appliance (its log file)
     stop: threading.Event = field(default_factory=threading.Event)
     state: dict[str, Any] = field(default_factory=dict)
 
@@ -84,6 +89,8 @@ class LiveScenario:
     lift: Callable[[FaultContext], None] = _nothing
     verdict: Callable[[FaultContext], str | None] = _nothing
     category: str = ""
+    odometry: str = ""  # run with this odometry source configured ("": the config's)
+    before_start: Callable[[FaultContext], None] | None = None
 
 
 @dataclass(frozen=True)
@@ -138,6 +145,15 @@ class Watch:
             latest = self.app.hub.latest()
             self.app.hub.wait_newer(latest.seq if latest else -1, timeout_s=0.5)
         return None
+
+
+def wait_for(condition: Callable[[], bool], limit_s: float, stop: threading.Event, poll_s: float = 0.1) -> bool:
+    """True once `condition()` holds (checked every `poll_s` on the stop event), False after `limit_s`."""
+    t0 = time.monotonic()
+    while not condition():
+        if time.monotonic() - t0 >= limit_s or stop.wait(poll_s):
+            return bool(condition())
+    return True
 
 
 def alive(app) -> tuple[bool, str]:

@@ -61,7 +61,14 @@ rules 99-realsense-libusb.rules, `rs-enumerate-devices`). A camera that stops de
 (unplugged, USB reset, the simulated device stopped) -> `DeviceError` after `stall_timeout_s`
 without a frameset (or `first_frame_timeout_s` after open), or at once when
 `device.is_connected()` turns False; `SensorThread` then closes, records the gap and reopens.
-`pipeline.start` runs in a helper thread and is abandoned after `open_timeout_s`. With
+`pipeline.start` runs in a helper thread and is abandoned after `open_timeout_s`.
+A frameset that arrives damaged is not delivered: `frame_problem` finds buffers cut short
+(trailing rows of exact zeros under rows with data: a transfer that ended early) and bands of
+noise (rows whose neighbouring pixels differ as random bytes do, far beyond any image or depth
+edge). Each is counted by reason in `stats()["rejected"]` and logged (the first of a kind at
+once, then a summary at most every 10 s); it still counts as a frame for the stall timeout
+(the camera is there, it is the transfer that failed), so damaged frames never reopen the
+camera. With
 `record_to`, each reopen records to a new file (`run.db3`, `run-2.db3`, ...), so a replug does
 not overwrite what was recorded before it.
 """
@@ -69,6 +76,7 @@ not overwrite what was recorded before it.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -109,6 +117,47 @@ PRESETS: dict[str, CameraPreset] = {p.name: p for p in (CameraPreset(848, 480, 1
                                                         CameraPreset(640, 480, 15), CameraPreset(640, 480, 30))}
 DEFAULT_PRESET = "848x480@15"
 ALIGN_MODES = ("auto", "always")
+
+# Damaged framesets (`frame_problem`). Rendered frames and real D435 frames stay far from these:
+# neighbouring colour pixels differ by 8 levels at most in the simulator's scenes (a busy real
+# scene by a few tens), random bytes by 85; neighbouring valid depth pixels by under 0.7 m on
+# average along a row (edges are a few pixels of a row), random z16 by about 22 m.
+TRUNCATED_MIN_ROWS_COLOUR = 8  # colour rows of exact zeros at the bottom (a sensor never gives 0, 0, 0)
+TRUNCATED_MIN_FRAC_DEPTH = 0.125  # depth can lack data in places: only a long empty tail counts
+NOISE_COLOUR_LEVELS = 48.0  # mean |difference| of neighbouring pixels along a row: noise above this
+NOISE_DEPTH_M = 5.0  # the same for neighbouring valid depth pixels
+NOISE_MIN_FRAC = 1 / 16  # of the rows (checked on every 4th)
+PROBLEM_LOG_EVERY_S = 10.0
+
+
+def frame_problem(rgb: np.ndarray, depth: np.ndarray, depth_scale_m_per_unit: float) -> str | None:
+    """Why a frameset is damaged (a short transfer or a band of noise), or None.
+
+    A dark, blank or empty picture is not damaged: that is for the perception worker to judge."""
+    h = rgb.shape[0]
+    if depth.shape[:2] != rgb.shape[:2]:
+        return f"truncated: depth {depth.shape[1]}x{depth.shape[0]} and colour {rgb.shape[1]}x{h} differ"
+    for name, img, min_rows in (("colour", rgb, TRUNCATED_MIN_ROWS_COLOUR),
+                                ("depth", depth, max(1, int(TRUNCATED_MIN_FRAC_DEPTH * h)))):
+        filled = img.reshape(h, -1).any(axis=1)
+        if filled.any():
+            tail = int(np.argmax(filled[::-1]))  # empty rows after the last row with data
+            if tail >= min_rows:
+                return f"truncated: the last {tail} of {h} rows of the {name} frame are empty"
+    step = 4
+    need = max(1, int(NOISE_MIN_FRAC * h / step))
+    colour = rgb[::step].astype(np.int16)
+    noisy = int(np.count_nonzero(np.abs(np.diff(colour, axis=1)).mean(axis=tuple(range(1, colour.ndim)))
+                                 > NOISE_COLOUR_LEVELS))
+    if noisy >= need:
+        return f"garbled: {noisy * step} of {h} colour rows are noise"
+    d = depth[::step].astype(np.int32)
+    valid = (d[:, 1:] > 0) & (d[:, :-1] > 0)
+    jumps = np.where(valid, np.abs(np.diff(d, axis=1)), 0).sum(axis=1) / np.maximum(valid.sum(axis=1), 1)
+    noisy = int(np.count_nonzero(jumps * depth_scale_m_per_unit > NOISE_DEPTH_M))
+    if noisy >= need:
+        return f"garbled: {noisy * step} of {h} depth rows are noise"
+    return None
 
 
 def camera_preset(preset: str | CameraPreset) -> CameraPreset:
@@ -208,6 +257,10 @@ class RealSenseSource:
         self._opens = 0
         self._align_used = ""
         self._playback_finished = False
+        self._rejected: dict[str, int] = {}  # damaged framesets by reason ("truncated", "garbled")
+        self._rejected_logged = 0
+        self._rejected_logged_s = -math.inf
+        self.last_rejected = ""
 
     # -- SensorSource -----------------------------------------------------------------------
     def open(self, clock: Callable[[], float]) -> None:
@@ -299,16 +352,36 @@ class RealSenseSource:
         depth_mm = frozen_array(np.array(depth.get_data(), dtype=np.uint16, copy=True))
         number = int(colour.get_frame_number())
         intr = self.intrinsics
+        problem = frame_problem(rgb, depth_mm, self.depth_scale_m_per_unit)
         with self._lock:
             self._frames += 1
             if self._last_frame_number is not None and number > self._last_frame_number + 1:
                 self._skipped += number - self._last_frame_number - 1
             self._last_frame_number = number
-            self._last_frame_s = receipt
+            self._last_frame_s = receipt  # damaged or not, the camera delivers: no stall
+        if problem is not None:
+            self._reject(number, problem)
+            return None
         return RgbdFrame(receipt_s=receipt, device_time_s=float(colour.get_timestamp()) / 1000.0,
                          frame_number=number, rgb=rgb, depth_mm=depth_mm,
                          depth_scale_m_per_unit=self.depth_scale_m_per_unit,
                          fx_px=intr["fx_px"], fy_px=intr["fy_px"], cx_px=intr["cx_px"], cy_px=intr["cy_px"])
+
+    def _reject(self, number: int, problem: str) -> None:
+        """Count a damaged frameset; log the first of each kind at once, then at most every 10 s."""
+        kind = problem.split(":", 1)[0]
+        now = self._clock()
+        with self._lock:
+            first = kind not in self._rejected
+            self._rejected[kind] = self._rejected.get(kind, 0) + 1
+            self.last_rejected = f"frame {number}: {problem}"
+            total = sum(self._rejected.values())
+            due = first or now - self._rejected_logged_s >= PROBLEM_LOG_EVERY_S
+            if due:
+                since, self._rejected_logged, self._rejected_logged_s = total - self._rejected_logged, total, now
+        if due:
+            logger.warning("%s: damaged frame not delivered (%s)%s", self.name, self.last_rejected,
+                           f"; {since} damaged since the last report" if since > 1 else "")
 
     def close(self) -> None:
         pipe, self._pipe = self._pipe, None
@@ -323,6 +396,7 @@ class RealSenseSource:
         with self._lock:
             return {"preset": self.preset.name if self.playback is None else "playback",
                     "frames": self._frames, "incomplete": self._incomplete,
+                    "rejected": dict(self._rejected), "last_rejected": self.last_rejected,
                     "skipped_frame_numbers": self._skipped, "stalls": self._stalls, "opens": self._opens,
                     "align": self._align_used, "intrinsics": dict(self.intrinsics or {}),
                     "depth_scale_m_per_unit": self.depth_scale_m_per_unit,

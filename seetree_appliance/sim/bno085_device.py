@@ -7,6 +7,8 @@
     emu.unplug(); emu.replug()             # the pty closes; a new one behind the same path
     emu.reset()                            # the device resets itself mid-run and re-advertises
     emu.silent = True                      # it reads what the host sends and never answers
+    emu.freeze_rotation()                  # reports keep coming, the rotation in them stops changing
+    emu.unfreeze_rotation()
     Bno085Emulator(run.imu, rvc=True)      # PS0/PS1 set for UART-RVC: 0xAA 0xAA frames, no SHTP
     emu.stop()
 
@@ -33,6 +35,12 @@ sequence number, status (accuracy status in bits 1:0, delay bits 13:8 in bits 7:
 LSB, the quaternion i, j, k, real as Q14 int16 and, for 0x05, the heading accuracy estimate as
 Q12 radians. When it is late (the machine stalled) it sends the overdue samples together, each
 after the first behind a timestamp rebase (0xFA, cumulative, 100 us), as the hub does.
+
+A device that never answers (wrong wiring, RVC mode, no power) is `silent=True`, from the start
+or set later; clearing it makes the device answer the next reset or request (the driver's next
+open). `freeze_rotation()` is a fusion that is stuck: the reports keep their rate, sequence
+numbers and timestamps, but each repeats the quaternion (and accuracy) of the last report
+before it, until `unfreeze_rotation()`.
 
 The orientation: yaw from the simulated IMU (`sim.sensors.simulate_imu`, map frame), interpolated
 (unwrapped) at each report's sample time, minus `heading_offset_rad` (what the driver adds back:
@@ -231,6 +239,9 @@ class Bno085Emulator:
         self.pitch_amplitude_rad = float(pitch_amplitude_rad)
         self.silent = bool(silent)
         self.rvc = bool(rvc)
+        self._freeze_rotation = False
+        self._frozen: dict[int, tuple[tuple[int, int, int, int], int | None, int]] = {}  # report id -> (raw, acc, status)
+        self._last_rotation: dict[int, tuple[tuple[int, int, int, int], int | None, int]] = {}
         self._rvc_due = 0.0
         self._rvc_index = 0
         self._clock = clock
@@ -303,6 +314,16 @@ class Bno085Emulator:
     def inject_garbage(self, data: bytes) -> None:
         """Write raw bytes to the line, between two frames."""
         self._command("garbage", bytes(data))
+
+    def freeze_rotation(self) -> None:
+        """Reports keep coming, each with the rotation of the last report before this call."""
+        with self._lock:
+            self._freeze_rotation = True
+
+    def unfreeze_rotation(self) -> None:
+        with self._lock:
+            self._freeze_rotation = False
+            self._frozen.clear()
 
     def sim_time(self, host_t_s: float) -> float:
         return self.t0_s + (host_t_s - self._start_clock)
@@ -630,13 +651,16 @@ class Bno085Emulator:
         raw = tuple(_q(c, 14) for c in q)
         accuracy = float(np.interp(sim_t, self._t, self._acc))
         status = accuracy_status(accuracy)
+        acc_raw = _q(accuracy, 12) if feature == ROTATION_VECTOR else None
+        if self._freeze_rotation:  # a stuck fusion: the last rotation before the freeze, again and again
+            last = self._last_rotation.get(feature, (raw, acc_raw, status))
+            raw, acc_raw, status = self._frozen.setdefault(feature, last)
+        self._last_rotation[feature] = (raw, acc_raw, status)
         seq = self._report_seq.get(feature, 0)
         self._report_seq[feature] = (seq + 1) & 0xFF
         status_byte = ((DELAY_TICKS >> 8) << 2) | status
         report = struct.pack("<BBBBhhhh", feature, seq, status_byte, DELAY_TICKS & 0xFF, *raw)
-        acc_raw = None
-        if feature == ROTATION_VECTOR:
-            acc_raw = _q(accuracy, 12)
+        if acc_raw is not None:
             report += struct.pack("<h", acc_raw)
         return report, EmittedReport(feature, raw, sim_t, host_t, yaw_map, acc_raw, status)
 

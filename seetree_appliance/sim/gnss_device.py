@@ -6,6 +6,9 @@
         dev.unplug(); dev.replug()                    # close and reopen the pty, same dev.path
         dev.inject_garbage(b"\\x00\\xff junk\\r\\n")  # raw bytes on the line
         dev.corrupt_next_checksum()                   # the next sentence gets a wrong checksum
+        dev.freeze(); dev.unfreeze()                  # the same position, epoch after epoch
+        dev.jump(20.0, 0.0); dev.jump(0.0, 0.0)       # every position 20 m off (map frame), then back
+        dev.drift(0.2, heading_rad); dev.drift(0.0)   # walking away at 0.2 m/s, then snapping back
         dev.received                                  # every UBX frame the host sent, decoded
 
 Output. One epoch every CFG_RATE_MEAS x CFG_RATE_NAV ms of run time (default the simulator's
@@ -29,6 +32,16 @@ frame with a bad checksum and answers polls; the NAK makes the host's failure vi
 `respond=False` makes the device silent, for timeout tests. Transactions in CFG-VALSET are
 not modelled: each message is applied on receipt.
 
+Position faults (for the fault suite; the time, fix quality, satellites and HDOP stay as they
+were, as a receiver that is wrong without knowing it reports them): `freeze()` repeats the
+position, speed and course of the last epoch before it in every epoch until `unfreeze()`;
+`jump(dx_m, dy_m)` offsets every position by that many metres in the map frame (grid x, y)
+until `jump(0, 0)`; `drift(rate_mps, direction_rad)` adds an offset that grows at `rate_mps`
+along `direction_rad` (map frame, counter-clockwise from grid x) from the next epoch on, until
+`drift(0)`, after which the positions are right again at once (a receiver that re-converges).
+Offsets go through the map frame (`run.world.frame`): map metres, then WGS84. `sent[i].fault`
+names what an epoch carried.
+
 The pty. The master side belongs to the simulator (one thread does all its I/O, so an ACK
 never lands inside a sentence); the slave side is set raw and held open by the simulator
 too, so the line survives the host closing and reopening it. A new pty gets a new
@@ -39,6 +52,7 @@ unplugged it does not exist, as /dev/ttyACM0 vanishes when the USB cable is pull
 from __future__ import annotations
 
 import collections
+import dataclasses
 import datetime as _dt
 import math
 import os
@@ -201,10 +215,11 @@ class ReceivedUbx:
 
 @dataclass(frozen=True)
 class SentEpoch:
-    epoch: SimEpoch
+    epoch: SimEpoch           # as reported (position faults applied)
     sentences: tuple[str, ...]
     corrupted: tuple[str, ...]
     plugged: bool             # False: the epoch fell into an unplugged interval
+    fault: str = ""           # "", or "frozen", "offset" (a jump or a drift): what the position carried
 
 
 class SimulatedZedF9P:
@@ -255,6 +270,12 @@ class SimulatedZedF9P:
         self.finished = threading.Event()  # the run's last epoch has been written
         self._cond = threading.Condition()
         self._corrupt: list[str | None] = []
+        # position faults (see the module docstring), read by the device thread under _cond
+        self._freeze_wanted = False
+        self._frozen: SimEpoch | None = None
+        self._last_reported: SimEpoch | None = None
+        self._jump_m = (0.0, 0.0)
+        self._drift: tuple[float, float, int | None] | None = None  # (rate m/s, direction rad, start run ms)
         self._requests: list[tuple[Callable[[], Any], threading.Event, list]] = []
         self._req_lock = threading.Lock()
         self._stop = threading.Event()
@@ -317,6 +338,63 @@ class SimulatedZedF9P:
         """The next sentence (of type `kind`, e.g. "GGA", when given) gets a wrong checksum."""
         with self._cond:
             self._corrupt.append(kind)
+
+    def freeze(self) -> None:
+        """Report the last epoch's position, speed and course in every epoch until `unfreeze()`."""
+        with self._cond:
+            self._freeze_wanted = True
+
+    def unfreeze(self) -> None:
+        with self._cond:
+            self._freeze_wanted = False
+            self._frozen = None
+
+    def jump(self, dx_m: float, dy_m: float) -> None:
+        """Every position from the next epoch on is off by (dx_m, dy_m) in the map frame; (0, 0) ends it."""
+        self._need_frame()
+        with self._cond:
+            self._jump_m = (float(dx_m), float(dy_m))
+
+    def drift(self, rate_mps: float, direction_rad: float = 0.0) -> None:
+        """From the next epoch on the position walks away at `rate_mps` along `direction_rad` (map
+        frame); `drift(0)` ends it and the positions are right again."""
+        self._need_frame()
+        with self._cond:
+            self._drift = (float(rate_mps), float(direction_rad), None) if rate_mps else None
+
+    def _need_frame(self) -> None:
+        if self.run is None:
+            raise RuntimeError("position faults need a simulated run (the map frame converts the offsets)")
+
+    def _faulted(self, epoch: SimEpoch) -> tuple[SimEpoch, str]:
+        """The epoch as the faulty receiver reports it (device thread)."""
+        with self._cond:
+            if self._freeze_wanted and self._frozen is None:
+                self._frozen = self._last_reported or epoch
+            frozen = self._frozen
+            dx, dy = self._jump_m
+            if self._drift is not None:
+                rate, direction, start = self._drift
+                if start is None:
+                    start = epoch.run_t_ms
+                    self._drift = (rate, direction, start)
+                walked = rate * (epoch.run_t_ms - start) / 1000.0
+                dx, dy = dx + walked * math.cos(direction), dy + walked * math.sin(direction)
+        fault = ""
+        if frozen is not None:
+            epoch = dataclasses.replace(epoch, lat_deg=frozen.lat_deg, lon_deg=frozen.lon_deg,
+                                        altitude_m=frozen.altitude_m, speed_mps=frozen.speed_mps,
+                                        course_deg=frozen.course_deg)
+            fault = "frozen"
+        elif (dx or dy) and epoch.lat_deg is not None and epoch.lon_deg is not None:
+            frame = self.run.world.frame
+            x, y = frame.to_xy(epoch.lon_deg, epoch.lat_deg)
+            lon, lat = frame.to_lonlat(float(x) + dx, float(y) + dy)
+            epoch = dataclasses.replace(epoch, lat_deg=float(lat), lon_deg=float(lon))
+            fault = "offset"
+        with self._cond:
+            self._last_reported = epoch
+        return epoch, fault
 
     @property
     def plugged(self) -> bool:
@@ -454,7 +532,7 @@ class SimulatedZedF9P:
                         e.lat_sd_m, e.lon_sd_m)
 
     def _write_epoch(self, run_ms: int) -> None:
-        epoch = self._epoch_at(run_ms)
+        epoch, fault = self._faulted(self._epoch_at(run_ms))
         n = self._epoch_count
         self._epoch_count += 1
         kinds = [k for k in OUTPUT_ORDER if self.msg_rates.get(k, 0) > 0 and n % self.msg_rates[k] == 0]
@@ -470,7 +548,7 @@ class SimulatedZedF9P:
                 corrupted.append(k)
             self._write(nmea_sentence(bodies[k], corrupt=hit is not None))
         with self._cond:
-            self.sent.append(SentEpoch(epoch, tuple(kinds), tuple(corrupted), plugged))
+            self.sent.append(SentEpoch(epoch, tuple(kinds), tuple(corrupted), plugged, fault))
             self.sent_count += 1
             self._cond.notify_all()
 

@@ -4,6 +4,9 @@
     source = RealSenseSource("848x480@15", device_factory=sim.device)   # the real driver
     ...
     sim.unplug(); sim.replug()        # removal: frames stop, device() is None, then a new device
+    sim.pause_frames(); sim.resume_frames()   # still attached, but no frames (a stalled stream)
+    sim.corrupt_next(3, "truncated")  # the next 3 framesets cut short ("garbled": a band of noise)
+    sim.cover_lens("dark"); sim.uncover_lens()    # a hand or the night ("blank": mud, a cap, glare)
     sim.stop()                        # joins its threads
     sim.sent[frame_number]            # what was sent: drive time, pose, CRC-32 of rgb and depth
     sim.expected(frame_number)        # re-rendered (rgb, depth_mm) of that frame, bit-exact
@@ -29,6 +32,24 @@ The driver attaches it with `pipeline.set_device(sim.device())` (see sensors/rea
 why a context does not work). `unplug()` stops the feed and forgets the device, as a pulled
 cable does; `replug()` makes a new software device (a replugged camera is a new device to the
 SDK) and feeds it from the frame due now.
+
+Faults the device itself can have, for the fault suite (selftest/faults.py), all applied by
+the feed thread to what it injects, so that the real driver sees them:
+
+- `pause_frames()` / `resume_frames()`: the device stays attached (`device()` unchanged) but
+  sends nothing, as a stream that stalls; frame numbers stay on the drive clock, so the first
+  frame after `resume_frames()` jumps ahead.
+- `corrupt_next(n, how)`: the next `n` framesets are damaged: "truncated" (both buffers cut
+  short at a row between 30 % and 80 % of the height, the rest of the buffer zeros, as a
+  transfer that ended early; the SDK itself must get a whole buffer: a short one makes it read
+  past the end and crash), or "garbled" (a band of 25 % to 60 % of the rows of both buffers
+  replaced by random bytes).
+- `cover_lens(kind)` / `uncover_lens()`: "dark" (a hand over the camera, or the night: colour
+  a few levels above black, no depth) or "blank" (mud, a cap or glare: colour a flat light
+  grey, no depth).
+
+`sent[n].fault` says which of these the frame carried ("", "truncated", "garbled", "dark",
+"blank"); its CRCs are of what was sent.
 """
 
 from __future__ import annotations
@@ -52,6 +73,8 @@ from seetree_appliance.sim.trajectory import Trajectory
 
 logger = logging.getLogger("seetree.sim.realsense")
 SENT_KEEP_FRAMES = 900  # the frames of the last minute at 15 fps (tests look frames up by number)
+CORRUPTIONS = ("truncated", "garbled")
+LENS_COVERS = ("dark", "blank")
 
 DEPTH_UNITS_M = 0.001
 SERIAL = "SIM-D435-0001"
@@ -71,6 +94,7 @@ class SentFrame:
     pose: CameraPose
     rgb_crc: int
     depth_crc: int
+    fault: str = ""  # "", or the corruption or lens cover this frame carried
 
 
 class SimulatedD435:
@@ -108,6 +132,12 @@ class SimulatedD435:
         self.events: list[tuple[str, float]] = []  # ("start" | "unplug" | "replug" | "stop", clock)
         self.render_ms: list[float] = []
         self.error: BaseException | None = None
+        # faults (see the module docstring); read by the feed thread under _lock
+        self._paused = False
+        self._corrupt: list[str] = []
+        self._lens = ""
+        self.paused_skipped = 0  # frames not sent while paused
+        self.faults_sent = {k: 0 for k in CORRUPTIONS + LENS_COVERS}
 
     @classmethod
     def from_map(cls, orchard_map, seed: int = 0, *, alley: int | None = None, direction: int = 1,
@@ -201,6 +231,66 @@ class SimulatedD435:
             return
         self.events.append(("replug", self._clock()))
         self._plug()
+
+    def pause_frames(self) -> None:
+        """The camera stays attached but sends no frames until `resume_frames()`."""
+        with self._lock:
+            self._paused = True
+        self.events.append(("pause", self._clock()))
+
+    def resume_frames(self) -> None:
+        with self._lock:
+            self._paused = False
+        self.events.append(("resume", self._clock()))
+
+    def corrupt_next(self, n: int = 1, how: str = "truncated") -> None:
+        """Damage the next `n` framesets sent: "truncated" or "garbled" (module docstring)."""
+        if how not in CORRUPTIONS:
+            raise ValueError(f"unknown corruption {how!r}; use one of {', '.join(CORRUPTIONS)}")
+        with self._lock:
+            self._corrupt.extend([how] * int(n))
+
+    def cover_lens(self, kind: str = "dark") -> None:
+        """Every frame from now on shows a covered lens: "dark" or "blank", until `uncover_lens()`."""
+        if kind not in LENS_COVERS:
+            raise ValueError(f"unknown lens cover {kind!r}; use one of {', '.join(LENS_COVERS)}")
+        with self._lock:
+            self._lens = kind
+        self.events.append((f"cover {kind}", self._clock()))
+
+    def uncover_lens(self) -> None:
+        with self._lock:
+            self._lens = ""
+        self.events.append(("uncover", self._clock()))
+
+    def _fault_for_next(self) -> tuple[bool, str]:
+        """(paused, fault) for the frame about to be sent; takes one pending corruption."""
+        with self._lock:
+            if self._paused:
+                return True, ""
+            if self._lens:
+                return False, self._lens
+            return False, self._corrupt.pop(0) if self._corrupt else ""
+
+    def _damaged(self, n: int, fault: str, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's buffers as the fault makes them (new arrays; the rendered ones are kept)."""
+        rng = np.random.default_rng([self.frame_seed(n), 7])
+        h = rgb.shape[0]
+        if fault == "dark":
+            return rng.integers(0, 9, rgb.shape, dtype=np.uint8), np.zeros_like(depth)
+        if fault == "blank":
+            return rng.integers(222, 229, rgb.shape, dtype=np.uint8), np.zeros_like(depth)
+        rgb, depth = rgb.copy(), depth.copy()
+        if fault == "truncated":
+            cut = int(rng.integers(int(0.3 * h), int(0.8 * h)))
+            rgb[cut:] = 0
+            depth[cut:] = 0
+        elif fault == "garbled":
+            rows = int(rng.integers(int(0.25 * h), int(0.6 * h)))
+            top = int(rng.integers(0, h - rows))
+            rgb[top:top + rows] = rng.integers(0, 256, rgb[top:top + rows].shape, dtype=np.uint8)
+            depth[top:top + rows] = rng.integers(0, 65536, depth[top:top + rows].shape, dtype=np.uint16)
+        return rgb, depth
 
     def stop(self, timeout_s: float = 2.0) -> bool:
         """Stop feeding and drop the device; True when the threads have ended. Idempotent."""
@@ -322,6 +412,13 @@ class SimulatedD435:
                 wait = self.due_s(n) - self._clock()
                 if wait > 0 and stop.wait(wait):
                     return
+                paused, fault = self._fault_for_next()
+                if paused:  # attached but silent: the frame is due and never sent
+                    self.paused_skipped += 1
+                    continue
+                if fault:
+                    rgb, depth = self._damaged(n, fault, rgb, depth)
+                    self.faults_sent[fault] += 1
                 ts_ms = (n - 1) * 1000.0 / p.fps
                 for sensor, profile, pixels, bpp in ((depth_sensor, depth_profile, depth, 2),
                                                      (colour_sensor, colour_profile, rgb, 3)):
@@ -339,7 +436,7 @@ class SimulatedD435:
                 if len(self.sent) >= SENT_KEEP_FRAMES:  # bounded: the device runs for a whole drive
                     del self.sent[next(iter(self.sent))]
                 self.sent[n] = SentFrame(n, self.drive_time_s(n), ts_ms, self._clock(), pose,
-                                         frame_crc(rgb), frame_crc(depth))
+                                         frame_crc(rgb), frame_crc(depth), fault)
         except BaseException as exc:
             self.error = exc
             logger.exception("simulated D435 feed thread failed")

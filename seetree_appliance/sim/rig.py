@@ -15,7 +15,8 @@
   `sensors.wheel.WheelSource`.
 
 All four follow the same drive (one `SimRun` of a row traversal), paced in real time from
-`start()`, so the samples the drivers deliver can be checked against the simulation.
+`start()` (from drive time `start_s`, 0 by default), so the samples the drivers deliver can
+be checked against the simulation.
 """
 
 from __future__ import annotations
@@ -49,15 +50,18 @@ class SimulatedRig:
     wheel: Any = None
     wheel_port: int = 0
     devices: tuple[str, ...] = DEVICES
+    start_s: float = 0.0  # the drive time the devices started at
 
     @classmethod
     def from_map(cls, orchard_map: OrchardMap, seed: int = 0, *, alley: int | None = None, direction: int = 1,
                  sim_config: SimConfig | None = None, camera_preset: str = "848x480@15",
                  devices: tuple[str, ...] = DEVICES, drive: str = "traversal",
-                 row_lead_m: float = 40.0, next_row_m: float = 25.0, serpentine_rows: int = 5) -> "SimulatedRig":
+                 row_lead_m: float = 40.0, next_row_m: float = 25.0, serpentine_rows: int = 5,
+                 start_s: float = 0.0) -> "SimulatedRig":
         """`drive`: "traversal" (one alley end to end), "demo" (the last `row_lead_m` of an
         alley, a headland turn, and `next_row_m` into the next alley: demo.demo_drive) or
-        "serpentine" (`serpentine_rows` whole alleys with the turns between: trajectory.serpentine_drive)."""
+        "serpentine" (`serpentine_rows` whole alleys with the turns between: trajectory.serpentine_drive).
+        `start_s`: every device starts at this drive time (ValueError past the drive's end)."""
         from seetree_appliance.sim.render.scene import Scene
         from seetree_appliance.sim.run import simulate_run
         from seetree_appliance.sim.trajectory import row_traversal
@@ -85,25 +89,27 @@ class SimulatedRig:
         else:
             raise ValueError(f"unknown drive {drive!r}; use traversal, demo or serpentine")
         run = simulate_run(world, traj, sim_config, r_run)
-        rig = cls(world, run, devices=tuple(devices))
+        if not 0.0 <= start_s < run.truth.duration_s - 1.0:
+            raise ValueError(f"start_s {start_s:g} s is outside the {run.truth.duration_s:.0f} s drive")
+        rig = cls(world, run, devices=tuple(devices), start_s=float(start_s))
         if "camera" in devices:
             from seetree_appliance.sim.realsense_device import SimulatedD435
 
             rig.camera = SimulatedD435(Scene.from_world(world, r_scene), traj, preset=camera_preset,
-                                       camera=sim_config.camera, seed=seed)
+                                       camera=sim_config.camera, seed=seed, start_s=start_s)
         if "gnss" in devices:
             from seetree_appliance.sim.gnss_device import SimulatedZedF9P
 
-            rig.gnss = SimulatedZedF9P(run)
+            rig.gnss = SimulatedZedF9P(run, start_s=start_s)
         if "imu" in devices:
             from seetree_appliance.sim.bno085_device import Bno085Emulator
 
-            rig.imu = Bno085Emulator(run.imu)
+            rig.imu = Bno085Emulator(run.imu, t0_s=start_s)
         if "wheel" in devices:
             from seetree_appliance.sim.wheel_device import WheelUdpSender
 
             rig.wheel_port = free_udp_port()
-            rig.wheel = WheelUdpSender(run.wheel, ("127.0.0.1", rig.wheel_port))
+            rig.wheel = WheelUdpSender(run.wheel, ("127.0.0.1", rig.wheel_port), start_s=start_s)
         return rig
 
     def start(self) -> "SimulatedRig":

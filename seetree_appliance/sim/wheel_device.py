@@ -7,8 +7,9 @@
 The lines are exactly what `sensors.wheel` documents, so the real driver reads them. Pacing
 follows the drive's own sample times from when the sender starts (`realtime=True`), or
 sends everything at once (`realtime=False`, for tests that only check content).
-`count` limits the drive to its first samples. `unplug(samples)` drops the next `samples`
-samples, as a disconnected bridge would (the driver sees silence). `inject(raw)` sends arbitrary bytes as one datagram (garbage, a bad checksum).
+`count` limits the drive to its first samples; `start_s` starts it at that drive time (a
+restarted appliance on a vehicle that carries on from where it was). `unplug(samples)` drops
+the next `samples` samples, as a disconnected bridge would (the driver sees silence). `inject(raw)` sends arbitrary bytes as one datagram (garbage, a bad checksum).
 """
 
 from __future__ import annotations
@@ -18,16 +19,19 @@ import threading
 import time
 from collections.abc import Callable
 
+import numpy as np
+
 from seetree_appliance.sensors.wheel import format_line
 from seetree_appliance.sim.sensors import WheelOdometry as SimWheel
 
 
 class WheelUdpSender:
     def __init__(self, wheel: SimWheel, target: tuple[str, int], *, realtime: bool = True,
-                 lines_per_datagram: int = 1, count: int | None = None,
+                 lines_per_datagram: int = 1, count: int | None = None, start_s: float = 0.0,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.wheel = wheel
         self.count = len(wheel.t_s) if count is None else min(int(count), len(wheel.t_s))
+        self.first = min(self.count, int(np.searchsorted(wheel.t_s, start_s - 1e-9)))  # the first sample sent
         self.target = target
         self.realtime = realtime
         self.lines_per_datagram = max(1, int(lines_per_datagram))
@@ -66,11 +70,11 @@ class WheelUdpSender:
     def _run(self) -> None:
         t0 = self._clock()
         n = self.count
-        i = 0
+        i = first = self.first
         try:
             while i < n and not self._stop.is_set():
                 if self.realtime:
-                    wait = t0 + float(self.wheel.t_s[i] - self.wheel.t_s[0]) - self._clock()
+                    wait = t0 + float(self.wheel.t_s[i] - self.wheel.t_s[first]) - self._clock()
                     if wait > 0 and self._stop.wait(wait):
                         break
                 j = min(n, i + self.lines_per_datagram)
