@@ -86,8 +86,10 @@ def test_healthz_says_whether_snapshots_are_fresh():
         assert status == 503 and json.loads(body)["ok"] is False
         hub.publish(example_status(1))
         status, _, body = get(server, "/healthz")
-        assert status == 200 and json.loads(body) == {"ok": True, "reason": "", "seq": 1, "state": "converged",
-                                                      "converged": True, "age_s": 0.0}
+        health = json.loads(body)
+        assert 0.0 <= health.pop("age_s") < 1.0  # since the publish (the server hears it from the hub)
+        assert status == 200 and health == {"ok": True, "reason": "", "seq": 1, "state": "converged",
+                                            "converged": True}
         offset[0] = 10.0  # ten seconds later, still seq 1
         status, _, body = get(server, "/healthz")
         assert status == 503 and "no new status" in json.loads(body)["reason"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hmac
 import json
+import math
 import mimetypes
 import secrets
 from collections.abc import Mapping
@@ -58,9 +59,13 @@ def read_json(request: Request, required: Mapping[str, type | tuple[type, ...]] 
     if not request.body:
         raise HttpError(400, "the request needs a JSON body")
     try:
-        data = json.loads(request.body.decode("utf-8"))
+        data = json.loads(request.body.decode("utf-8"), parse_constant=_no_constant, parse_float=_finite_float)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise HttpError(400, f"the body is not JSON ({exc})") from None
+    except _NotFinite as exc:
+        raise HttpError(400, f"the body is not JSON ({exc})") from None
+    except RecursionError:  # (the body limit still lets through a few thousand nested brackets)
+        raise HttpError(400, "the body is not JSON the appliance reads (nested too deeply)") from None
     if not isinstance(data, dict):
         raise HttpError(400, "the body must be a JSON object")
     for name, kind in (required or {}).items():
@@ -79,14 +84,30 @@ def read_json(request: Request, required: Mapping[str, type | tuple[type, ...]] 
 
 
 def static_response(name: str) -> Response:
-    """One file of static/ (no directories, no dot files): 404 when there is none."""
-    if not name or "/" in name or name.startswith("."):
+    """One file of static/ (no directories, no dot files, no symbolic links: nothing outside
+    static/ is ever served): 404 when there is none."""
+    if not name or "/" in name or "\\" in name or "\x00" in name or name.startswith("."):
         raise HttpError(404, f"no such asset: {name}")
     path = STATIC_DIR / name
-    if not path.is_file():
+    if path.is_symlink() or not path.is_file() or path.resolve().parent != STATIC_DIR.resolve():
         raise HttpError(404, f"no such asset: {name}")
     ctype = CONTENT_TYPES.get(path.suffix, mimetypes.guess_type(path.name)[0] or "application/octet-stream")
     return Response(200, path.read_bytes(), ctype, {"Cache-Control": "no-cache"})
+
+
+class _NotFinite(ValueError):
+    pass
+
+
+def _no_constant(name: str) -> Any:
+    raise _NotFinite(f"{name} is not a JSON number")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise _NotFinite(f"{text} is out of range")
+    return value
 
 
 def static_route(request: Request) -> Response:

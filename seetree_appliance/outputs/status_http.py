@@ -4,6 +4,7 @@
     # GET /api/status   the latest ApplianceStatus.as_dict() as JSON (?particles=1 adds the sample)
     # GET /api/stream   text/event-stream: one `event: status` per snapshot, `id:` = seq (?particles=1 too)
     # GET /healthz      200 {"ok": true, ...} while snapshots are fresh, else 503
+    # GET /api/sim/truth (simulated devices only) the estimate beside the simulated truth
     server.stop()     # idempotent; closes every connection, returns within about a second
 
 Standard library only (no framework): a small HTTP/1.1 server written for bounds rather than
@@ -165,6 +166,42 @@ def check_path(raw_path: str) -> str:
     return path
 
 
+SIM_TRUTH_PATH = "/api/sim/truth"
+
+
+def sim_truth_route(hub: StatusHub, truth_at: Callable[[float], Mapping[str, Any] | None]
+                    ) -> Callable[[Request], Response]:
+    """GET /api/sim/truth, served only by an appliance on simulated devices (the fault suite and
+    tests measure localization through it): the latest snapshot's estimate beside the simulated
+    vehicle at that snapshot's time, the error between them, and the drive time now. `truth_at`:
+    monotonic time -> {"drive_time_s", "x_m", "y_m", "heading_rad"} (None before the drive starts).
+    Every answer says `"simulation_only": true`; a real appliance has no such route (404)."""
+
+    def handler(request: Request) -> Response:
+        now = time.monotonic()
+        status = hub.latest()
+        truth_now = truth_at(now)
+        body: dict[str, Any] = {"simulation_only": True, "monotonic_s": now,
+                                "drive_time_s": None if truth_now is None else truth_now["drive_time_s"],
+                                "seq": None, "snapshot_monotonic_s": None, "state": None, "converged": False,
+                                "estimate_xy_m": None, "truth_xy_m": None, "truth_heading_rad": None,
+                                "error_m": None}
+        if status is not None:
+            body.update(seq=status.seq, snapshot_monotonic_s=status.monotonic_s, state=status.state,
+                        converged=bool(status.converged))
+            truth = truth_at(status.monotonic_s)
+            if truth is not None:
+                body.update(truth_xy_m=[truth["x_m"], truth["y_m"]], truth_heading_rad=truth["heading_rad"],
+                            snapshot_drive_time_s=truth["drive_time_s"])
+            if status.x_m is not None and status.y_m is not None:
+                body["estimate_xy_m"] = [status.x_m, status.y_m]
+                if truth is not None:
+                    body["error_m"] = math.hypot(status.x_m - truth["x_m"], status.y_m - truth["y_m"])
+        return json_response(body, headers={"Cache-Control": "no-store"})
+
+    return handler
+
+
 class _HeadError(Exception):
     pass
 
@@ -188,7 +225,11 @@ class StatusHttpServer:
         self._thread: threading.Thread | None = None
         self._started = False
         self._stopped = False
-        self._latest_seen: tuple[int, float] | None = None  # (seq, when this server first saw it)
+        # (seq, when it was published, on this server's clock): stamped by a hub subscription, so
+        # that /healthz measures a snapshot's age from its publish, not from the first /healthz
+        # call to see it (a hung filter's last snapshot must not look fresh to a new client).
+        self._latest_seen: tuple[int, float] | None = None
+        self._unsubscribe: Callable[[], None] | None = None
         self.counts: dict[str, Any] = dict(accepted=0, rejected_busy=0, requests=0, streams=0, stream_events=0,
                                            dropped_slow=0, errors=0, statuses={})
         self.add_route("/api/status", self._get_status)
@@ -210,6 +251,12 @@ class StatusHttpServer:
         self._prefix_routes = sorted([r for r in self._prefix_routes if r[0] != path] + [(path, handler, methods)],
                                      key=lambda r: -len(r[0]))
 
+    def routes(self) -> dict[str, tuple[str, ...]]:
+        """Every route served: path (a prefix route's ends in "/") -> its methods."""
+        out = {path: methods for path, (_, methods) in self._routes.items()}
+        out.update({path: methods for path, _, methods in self._prefix_routes})
+        return out
+
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> StatusHttpServer:
         """Listen and serve in background threads; a port in use is a DeviceError. Idempotent;
@@ -222,10 +269,21 @@ class StatusHttpServer:
         self._listen = listen_socket(s.host, s.port, "status HTTP server", SECTION)
         self._wake_r, self._wake_w = socket.socketpair()
         self._started = True
+        self._unsubscribe = self.hub.subscribe(self._on_publish)
+        latest = self.hub.latest()
+        if latest is not None:
+            self._on_publish(latest)
         self._thread = threading.Thread(target=self._accept_loop, name="status-http", daemon=True)
         self._thread.start()
         logger.info("status HTTP server listening on %s:%d", *self.address[:2])
         return self
+
+    def _on_publish(self, status: ApplianceStatus) -> None:
+        """A hub subscriber (the publisher's thread): note when a new snapshot arrived; never blocks."""
+        now = self._clock()
+        with self._lock:
+            if self._latest_seen is None or self._latest_seen[0] != status.seq:
+                self._latest_seen = (status.seq, now)
 
     def stop(self, timeout_s: float = 1.0) -> None:
         """Stop accepting, cut every connection (streams included) and join their threads."""
@@ -233,6 +291,8 @@ class StatusHttpServer:
             return
         self._stopped = True
         deadline = time.monotonic() + timeout_s
+        if self._unsubscribe is not None:
+            self._unsubscribe()
         self._stop.set()
         try:
             self._wake_w.send(b"\0")
@@ -594,5 +654,5 @@ def _close(sock: socket.socket) -> None:
         pass
 
 
-__all__ = ["SECTION", "HttpError", "HttpSettings", "Request", "Response", "StatusHttpServer", "check_path",
-           "json_response", "status_json"]
+__all__ = ["SECTION", "SIM_TRUTH_PATH", "HttpError", "HttpSettings", "Request", "Response", "StatusHttpServer",
+           "check_path", "json_response", "sim_truth_route", "status_json"]

@@ -22,7 +22,13 @@ from seetree_appliance.errors import FrameError, ModelError
 from seetree_appliance.perception.classmap import class_names, resolve_roles
 from seetree_appliance.perception.detection import Detection
 from seetree_appliance.perception.letterbox import Letterbox
-from seetree_appliance.perception.model_io import ModelLayout, check_model_file, check_outputs, inspect_model
+from seetree_appliance.perception.model_io import (
+    PROBE_GREY,
+    ModelLayout,
+    check_model_file,
+    check_outputs,
+    inspect_model,
+)
 from seetree_appliance.perception.providers import create_session, ort_reason
 from seetree_appliance.perception.semantic import decode_semantic
 from seetree_appliance.perception.settings import SegmenterConfig
@@ -67,8 +73,16 @@ class Segmenter:
         self.roles: dict[int, str] = resolve_roles(names, self.config.class_map, background_id=0 if semantic else None,
                                                    model_path=str(self.model_path))
         self.class_names = names
+        self._trial_run()
         logger.info("segmenter %s: %s decoder, input %dx%d px, classes %s", self.model_path, self.layout.decoder,
                     *self.layout.input_size_px, {i: f"{names[i]}->{r}" for i, r in self.roles.items()})
+
+    def _trial_run(self) -> None:
+        """One grey frame through the model at load: a model that declares the shapes a decoder
+        reads but computes others (a bad export) is refused now, with the shapes in the message,
+        not at every frame of a running appliance that then never localizes. It also warms the
+        provider up before the first real frame."""
+        self._run(np.full((1, 3) + self.layout.input_size_px, PROBE_GREY, dtype=self.layout.input_dtype))
 
     @property
     def input_size_px(self) -> tuple[int, int]:
