@@ -21,6 +21,9 @@ def register(subparsers) -> None:
                    help="comma-separated sources (default: all four)")
     p.add_argument("--scenarios", default="in_row_900,in_row_100,turns",
                    help="comma-separated: in_row_900, in_row_100, turns")
+    p.add_argument("--world-map", metavar="TRUE",
+                   help="simulate the world from this (true) map, exactly, while the filter uses --map (e.g. a map "
+                        "built by `seetree map build`); trials are scored on poses, so the ids may differ")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated world, drives and trials")
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--sim-config", help="TOML overriding the simulator's noise (see `seetree sim defaults`)")
@@ -76,6 +79,8 @@ def _eval(args) -> int:
             raise SeeTreeError("--cached DIR and --regimen CSV go together (and --map the original's map JSON)")
         if args.observations != "simulated":
             raise SeeTreeError("--observations applies to simulated drives; the cached data brings its own detections")
+        if args.world_map:
+            raise SeeTreeError("--world-map applies to simulated drives; the cached data brings its own world")
         ev = setup.cached(args.map, args.cached, args.regimen, args.trials, args.seed)
         print("cached data holds wheel odometry only: --odometry, --scenarios, --starts and --turns do not "
               "apply; each regimen test runs --trials trials, labelled by its start area's size")
@@ -95,7 +100,8 @@ def _eval(args) -> int:
                              odometry, scenarios, args.sim_config,
                              progress_factory=lambda n, desc: tqdm(total=n, desc=desc, leave=False,
                                                                    unit="drive" if desc.startswith("sim") else "frame"),
-                             perception=perception, workers=args.workers, render_cache=args.render_cache)
+                             perception=perception, workers=args.workers, render_cache=args.render_cache,
+                             world_map_path=args.world_map)
     orchard_map, runs, tasks, cfg, title = ev.orchard_map, ev.runs, ev.tasks, ev.config, ev.title
     if not tasks:
         raise SeeTreeError("no trials to run: check --starts/--trials/--turns and --scenarios")
@@ -106,7 +112,7 @@ def _eval(args) -> int:
     tables = report.markdown_tables(rows)
     print(f"\n{title}: {len(result.trials)} trials in {elapsed:.0f} s\n")
     print(tables)
-    extra = {"map": args.map, "seed": args.seed, "observations": args.observations,
+    extra = {"map": args.map, "world_map": args.world_map, "seed": args.seed, "observations": args.observations,
              "visual_odometry": args.visual_odometry, "title": title, "trials_run": len(result.trials), "run_time_s": round(elapsed, 1),
              "workers": args.workers or os.cpu_count()}
     if args.json:

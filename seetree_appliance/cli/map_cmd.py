@@ -1,4 +1,5 @@
-"""`seetree map info|validate|convert|generate`: look at, check, convert and make orchard maps.
+"""`seetree map info|validate|convert|generate|build|update|compare`: look at, check, convert,
+make, build from a drive, update from a later drive, and score orchard maps.
 
 Parsers only name options; handlers import the orchard modules when they run, so
 `seetree --help` stays fast. Recipe defaults live in orchard/generate.py alone: options
@@ -84,6 +85,47 @@ def register(subparsers) -> None:
         generate.add_argument("--" + field_name.replace("_", "-"), dest=field_name, type=kind,
                               default=None, help=help_text)
     generate.set_defaults(func=_generate)
+
+    build = sub.add_parser(
+        "build", help="build a map from a recorded drive (RGB-D frames, RTK GNSS, IMU heading)",
+        description="Detect the trunks in every frame, place them from the RTK antenna through the lever arms "
+                    "([gnss] antenna_*, [camera] lever_arm_*), fuse the detections of each trunk and number the rows "
+                    "(docs/mapping.md).")
+    build.add_argument("--recording", required=True, metavar="DIR", help="recording directory or segment")
+    build.add_argument("--out", required=True, metavar="FILE", help="the map to write (.geojson)")
+    build.add_argument("--name", help="map name (default: the output file name)")
+    build.add_argument("--frame-from", metavar="MAP", help="use this map's metric frame (default: the UTM zone of "
+                                                           "the first fix)")
+    build.add_argument("--truth", metavar="MAP", help="a true map (simulated drives): print how the built map "
+                                                      "compares with it")
+    build.add_argument("--plot", metavar="PNG", help="with --truth: draw the built map's errors")
+    _add_drive_options(build)
+    build.set_defaults(func=_build)
+
+    update = sub.add_parser(
+        "update", help="re-estimate a map's widths and positions from a later drive",
+        description="Trunks seen again get the drive's width and a refined position; trees driven past but not "
+                    "seen are reported missing, unmapped trunks new; objects not driven past are left as they are.")
+    update.add_argument("--map", required=True, metavar="OLD", help="the map to update (.geojson)")
+    update.add_argument("--recording", required=True, metavar="DIR", help="the later drive's recording")
+    update.add_argument("--out", metavar="FILE", help="where the updated map goes")
+    update.add_argument("--in-place", action="store_true", help="replace OLD itself (atomically) instead of --out")
+    update.add_argument("--drop-missing", action="store_true",
+                        help="remove the objects reported missing (default: keep them, flagged missing)")
+    _add_drive_options(update)
+    update.set_defaults(func=_update)
+
+    compare = sub.add_parser("compare", help="score a built map against the true map",
+                             description="Trees found, spurious entries, position and width errors "
+                                         "(docs/mapping.md).")
+    compare.add_argument("built", help="the built map")
+    compare.add_argument("truth", help="the true map")
+    compare.add_argument("--recording", metavar="DIR",
+                         help="the drive the map was built from: count only the trees it drove past")
+    compare.add_argument("--config", metavar="TOML", help="appliance config (default: the recording's)")
+    compare.add_argument("--json", metavar="FILE", help="write the figures as JSON")
+    compare.add_argument("--plot", metavar="PNG", help="draw the built map's errors")
+    compare.set_defaults(func=_compare)
 
 
 def _origin(args):
@@ -195,4 +237,159 @@ def _generate(args) -> int:
     save_any(m, args.out)
     print(f"wrote {args.out}: {len(m)} objects ({int((~m.is_post).sum())} trees, "
           f"{int(m.is_post.sum())} posts) in {len(m.row_numbers)} rows, seed {recipe.seed}")
+    return 0
+
+
+# ---------------------------------------------------------------- build / update / compare
+
+def _add_drive_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="TOML", help="appliance config of the drive (default: the one recorded "
+                                                    "with it); its [mapping] section tunes the builder")
+    p.add_argument("--model", help="ONNX segmentation model (default: the config's [perception] model)")
+    p.add_argument("--providers", help="onnxruntime providers, comma-separated (default: the config's)")
+    p.add_argument("--workers", type=int, default=1, help="processes running perception (default 1)")
+    p.add_argument("--json", metavar="FILE", help="write the report as JSON")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+
+
+def _check_out(path: str, force: bool, flag: str = "--out") -> None:
+    from pathlib import Path
+
+    from seetree_appliance.errors import SeeTreeError
+
+    if Path(path).is_dir():
+        raise SeeTreeError(f"{flag} {path} is a directory; give the map file to write (.geojson).")
+    if Path(path).exists() and not force:
+        raise SeeTreeError(f"{flag} {path} exists; give a new file, or --force to replace it.")
+
+
+def _drive_args(args):
+    from seetree_appliance.errors import SeeTreeError
+    from seetree_appliance.mapping.build import read_drive
+
+    if args.workers < 1:
+        raise SeeTreeError(f"--workers must be >= 1 (got {args.workers})")
+    providers = tuple(p.strip() for p in args.providers.split(",") if p.strip()) if args.providers else None
+    return read_drive(args.recording, args.config), providers
+
+
+def _frames_bar(drive, desc: str):
+    from tqdm import tqdm
+
+    from seetree_appliance.mapping.build import recorded_frame_count
+
+    return tqdm(total=recorded_frame_count(drive.path), desc=desc, unit="frame")
+
+
+def _write_json(path: str, data: dict) -> None:
+    from seetree_appliance.orchard.geojson_io import atomic_write_text
+
+    atomic_write_text(path, json.dumps(data, indent=2, default=str) + "\n")
+
+
+def _build(args) -> int:
+    import time
+    from pathlib import Path
+
+    from seetree_appliance.errors import SeeTreeError
+    from seetree_appliance.mapping.build import build_map
+    from seetree_appliance.orchard.geojson_io import load_map, save_map
+
+    _check_out(args.out, args.force)
+    if args.plot and not args.truth:
+        raise SeeTreeError("--plot draws the errors against a true map: add --truth MAP.")
+    frame = load_map(args.frame_from).frame if args.frame_from else None
+    truth = load_map(args.truth) if args.truth else None
+    started = time.monotonic()
+    drive, providers = _drive_args(args)
+    with _frames_bar(drive, "perception") as bar:
+        result = build_map(drive, name=args.name or Path(args.out).stem, frame=frame, workers=args.workers,
+                           model_path=args.model, providers=providers, progress=bar.update)
+    save_map(result.map, args.out)
+    r = result.report
+    elapsed = time.monotonic() - started
+    r["wall_s"] = round(elapsed, 1)
+    print(f"wrote {args.out}: {r['objects']} objects ({r['trees']} trees, {r['posts']} posts) in {r['rows']} rows, "
+          f"{r['review']} flagged for review; from {r['frames_used']} of {r['frames_recorded']} frames "
+          f"({r['detections']} detections, {r['frames_without_pose']} frames without an RTK pose) in {elapsed:.0f} s")
+    for session, off in r["heading_offset_deg"].items():
+        print(f"  IMU heading offset against the RTK track ({session}): " + (
+            f"median {off['median']:+.2f} deg ({off['min']:+.2f}..{off['max']:+.2f}), heading SD "
+            f"{off['heading_sd']:.2f} deg" if off["aligned_fixes"] else
+            "not estimated (no straight driving with RTK, or [mapping] align_heading off): the IMU heading as "
+            "recorded, trunks may be off by centimetres"))
+    if truth is not None:
+        from seetree_appliance.mapping.build import driven_past
+        from seetree_appliance.mapping.compare import compare_maps, format_comparison
+
+        area = driven_past(truth.with_frame(result.map.frame), result.camera_xy_m, result.camera_yaw_rad,
+                           result.frame_info, drive.config)
+        comparison = compare_maps(result.map, truth, area)
+        r["comparison"] = comparison
+        print(f"against {args.truth}:")
+        print("  " + format_comparison(comparison).replace("\n", "\n  "))
+        if args.plot:
+            from seetree_appliance.mapping.plots import plot_comparison
+
+            plot_comparison(result.map, truth, args.plot, area,
+                            title=f"{args.out} against {args.truth}")
+            print(f"wrote {args.plot}")
+    if args.json:
+        _write_json(args.json, r)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _update(args) -> int:
+    import os
+
+    from seetree_appliance.errors import SeeTreeError
+    from seetree_appliance.mapping.update import format_update, update_map
+    from seetree_appliance.orchard.geojson_io import load_map, save_map
+
+    if args.in_place == bool(args.out):
+        raise SeeTreeError("map update writes the updated map to --out FILE (or, with --in-place, over --map); "
+                           "give exactly one of them.")
+    out = args.map if args.in_place else args.out
+    if not args.in_place:
+        if os.path.exists(out) and os.path.samefile(out, args.map):
+            raise SeeTreeError(f"--out {out} is the map being updated; give another file, or --in-place to "
+                               "replace it.")
+        _check_out(out, args.force)
+    old = load_map(args.map)
+    drive, providers = _drive_args(args)
+    with _frames_bar(drive, "perception") as bar:
+        result = update_map(old, drive, drop_missing=args.drop_missing, workers=args.workers,
+                            model_path=args.model, providers=providers, progress=bar.update)
+    save_map(result.map, out)
+    print(format_update(result, args.map, args.recording))
+    print(f"wrote {out}: {len(result.map)} objects")
+    if args.json:
+        _write_json(args.json, {**result.report, "changes": result.changes, "map": args.map, "out": out})
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _compare(args) -> int:
+    from seetree_appliance.mapping.compare import compare_maps, format_comparison
+    from seetree_appliance.orchard.geojson_io import load_map
+
+    built, truth = load_map(args.built), load_map(args.truth)
+    area = None
+    if args.recording:
+        from seetree_appliance.mapping.build import coverage_of_drive, read_drive
+
+        area = coverage_of_drive(read_drive(args.recording, args.config), truth)
+    comparison = compare_maps(built, truth, area)
+    driven = f" (trees driven past in {args.recording})" if area is not None else ""
+    print(f"{args.built} against {args.truth}{driven}")
+    print(format_comparison(comparison))
+    if args.plot:
+        from seetree_appliance.mapping.plots import plot_comparison
+
+        plot_comparison(built, truth, args.plot, area, title=f"{args.built} against {args.truth}")
+        print(f"wrote {args.plot}")
+    if args.json:
+        _write_json(args.json, comparison)
+        print(f"wrote {args.json}")
     return 0

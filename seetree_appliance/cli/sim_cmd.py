@@ -1,5 +1,6 @@
 """`seetree sim`: the simulator's configuration, self-checks, rendered data sets, the render
-benchmark and visual-odometry drift on rendered frames (argument parsing and printing only)."""
+benchmark, visual-odometry drift on rendered frames and simulated mapping drives (argument
+parsing and printing only)."""
 
 from __future__ import annotations
 
@@ -180,6 +181,56 @@ def _vo_drift(args) -> int:
     return 0
 
 
+def _int_list(text: str, flag: str) -> tuple[int, ...]:
+    from seetree_appliance.errors import DataError
+    try:
+        return tuple(int(p) for p in text.split(",") if p.strip())
+    except ValueError:
+        raise DataError(f"{flag} must be comma-separated alley numbers, e.g. 1,2 (got {text!r})") from None
+
+
+def _legs(text: str) -> tuple[tuple[int, int], ...]:
+    from seetree_appliance.errors import DataError
+    legs = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        if part[-1:] not in "+-" or not part[:-1].isdigit():
+            raise DataError(f"--legs: {part!r} is not an alley number followed by + or - (e.g. 1-,2+)")
+        legs.append((int(part[:-1]), 1 if part[-1] == "+" else -1))
+    return tuple(legs)
+
+
+def _mapping_drive(args) -> int:
+    from tqdm import tqdm
+
+    from seetree_appliance.errors import DataError
+    from seetree_appliance.sim.mapping_drive import MappingDriveSpec, write_mapping_drive
+    if args.alleys and args.legs:
+        raise DataError("give --alleys or --legs, not both")
+    spec = MappingDriveSpec(alleys=_int_list(args.alleys, "--alleys") if args.alleys else None,
+                            legs=_legs(args.legs) if args.legs else None, speed_mps=args.speed_mps,
+                            turn_speed_mps=args.turn_speed_mps, fps=args.fps, lighting=args.lighting,
+                            preset=args.preset, camera_height_m=args.camera_height_m, seed=args.seed,
+                            model_path=args.model)
+    orchard_map = _load_map(args.map)
+    bars = []
+
+    def progress(done: int, total: int) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, desc="rendering + recording", unit="frame"))
+        bars[0].update(done - bars[0].n)
+    try:
+        s = write_mapping_drive(orchard_map, args.out, spec, _config(args), map_path=args.map, progress=progress)
+    finally:
+        for bar in bars:
+            bar.close()
+    legs = " ".join(f"{a}{'+' if d > 0 else '-'}" for a, d in s.legs)
+    print(f"wrote {s.out_dir}: {s.frames} frames at {args.fps:g} fps, {s.gnss_fixes} RTK fixes, {s.imu_samples} IMU "
+          f"and {s.wheel_samples} wheel samples; {s.length_m:.0f} m in {s.duration_s:.0f} s of drive over "
+          f"{len(s.legs)} legs ({legs}); {s.bytes_written / 2**20:.0f} MiB; {s.wall_s:.0f} s wall, "
+          f"render median {s.render_ms_median:.0f} ms/frame")
+    return 0
+
+
 def _add_render_args(p, lighting_default: str) -> None:
     p.add_argument("--map", default=DEFAULT_MAP, help=f"orchard map (default {DEFAULT_MAP})")
     p.add_argument("--preset", default="848x480", help="D435 colour intrinsics: 848x480 (default) or 640x480")
@@ -236,6 +287,19 @@ def register(subparsers) -> None:
     p.add_argument("--plot", metavar="PATH", help="write a PNG: cumulative VO vs true distance, running drift")
     _add_render_args(p, "sun")
     p.set_defaults(func=_vo_drift)
+    p = sub.add_parser("mapping-drive", help="record a simulated mapping drive (RGB-D, RTK GNSS, IMU, wheel)",
+                       description="Render RGB-D frames along the alleys of a true map, each alley driven both ways, "
+                                   "with an RTK receiver on a mast and BNO085-like heading, and write them as a "
+                                   "recording for `seetree map build` (docs/mapping.md).")
+    p.add_argument("--out", required=True, metavar="DIR", help="recording directory (new or empty)")
+    p.add_argument("--alleys", metavar="LIST", help="alleys to drive, e.g. 1,2 (default: every alley)")
+    p.add_argument("--legs", metavar="LIST", help="exact legs instead, alley and direction, e.g. 1-,2+")
+    p.add_argument("--fps", type=float, default=2.0, help="camera frames per second (default 2)")
+    p.add_argument("--speed-mps", type=float, default=1.0, help="in-row speed (default 1 m/s)")
+    p.add_argument("--turn-speed-mps", type=float, default=0.5, help="headland-turn speed (default 0.5 m/s)")
+    p.add_argument("--model", default="models/trunks.onnx", help="model named in the recorded config")
+    _add_render_args(p, "sun")
+    p.set_defaults(func=_mapping_drive)
     sim.set_defaults(func=lambda args: (sim.print_help(), 2)[1])
 
 

@@ -25,31 +25,44 @@ class EvaluationSetup:
 def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, traversals: int,
               odometry: tuple[str, ...], scenarios: tuple[str, ...], sim_config_path: str | None = None,
               progress_factory=None, perception=None, workers: int | None = None,
-              render_cache: str | None = None) -> EvaluationSetup:
+              render_cache: str | None = None, world_map_path: str | None = None) -> EvaluationSetup:
     """Simulate the drives behind a map and lay out the paper's trials on them.
 
     `progress_factory(total, desc)`, when given, returns a context manager with `update(n)`.
     `perception` (a rendered.PerceptionSettings), when given, replaces the observation-level
     detections of the drives the trials use with rendered frames through the perception stack.
+    `world_map_path`, when given, is the truth: the world is that map exactly (no simulated
+    mapping error), while the filter localizes in `map_path` (e.g. a map built from a drive,
+    whose ids differ; trials are scored on poses only), taken into the world map's frame.
     """
+    from dataclasses import replace
+
     from seetree_appliance.evaluation.simulated import simulate_drives
     from seetree_appliance.orchard.geojson_io import load_map
     from seetree_appliance.sim.config import SimConfig, load_sim_config
 
     orchard_map = load_map(map_path)
     sim_config = load_sim_config(sim_config_path) if sim_config_path else SimConfig.default()
+    world_map = orchard_map
+    if world_map_path is not None:
+        world_map = load_map(world_map_path)
+        orchard_map = orchard_map.with_frame(world_map.frame)  # one set of metres for world and filter
+        # The filter's map carries its own (real) errors against the truth: add no simulated ones.
+        sim_config = replace(sim_config, world=replace(sim_config.world, mapping_error_sd_m=0.0))
     n_trav = traversals if any(s != "turns" for s in scenarios) else 0
     n_turns = turns if "turns" in scenarios else 0
     if progress_factory is not None:
         with progress_factory(n_trav + n_turns, "simulating drives") as bar:
-            world, runs, sims = simulate_drives(orchard_map, sim_config, seed, n_trav, n_turns, progress=bar.update)
+            world, runs, sims = simulate_drives(world_map, sim_config, seed, n_trav, n_turns, progress=bar.update)
     else:
-        world, runs, sims = simulate_drives(orchard_map, sim_config, seed, n_trav, n_turns)
+        world, runs, sims = simulate_drives(world_map, sim_config, seed, n_trav, n_turns)
     cfg = protocol.ProtocolConfig(starts=starts, trials=trials, turns=turns, odometry=odometry,
                                   scenarios=scenarios, seed=seed)
     # Starts are laid out on the simulated drives' truth (a trunk in view), not on their detections.
     tasks = protocol.build_tasks(orchard_map, runs, cfg)
     title = f"simulated on {map_path}, seed {seed}"
+    if world_map_path is not None:
+        title = f"filter on {map_path}, world simulated from {world_map_path} (no added mapping error), seed {seed}"
     if perception is not None:
         from seetree_appliance.evaluation.rendered import render_observations
 
@@ -58,11 +71,12 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
         desc = f"rendering + perception ({perception.mode})"
         if progress_factory is not None:
             with progress_factory(total, desc) as bar:
-                runs, stats = render_observations(world, sims, runs, sim_config, seed, perception, map_path,
-                                                  workers, render_cache, needed, progress=bar.update)
+                runs, stats = render_observations(world, sims, runs, sim_config, seed, perception,
+                                                  world_map_path or map_path, workers, render_cache, needed,
+                                                  progress=bar.update)
         else:
-            runs, stats = render_observations(world, sims, runs, sim_config, seed, perception, map_path,
-                                              workers, render_cache, needed)
+            runs, stats = render_observations(world, sims, runs, sim_config, seed, perception,
+                                              world_map_path or map_path, workers, render_cache, needed)
         title += (f", observations {perception.mode}"
                   + (f" ({perception.model_path})" if perception.mode == "rendered" else "")
                   + f": {stats.frames} frames, {stats.detections / max(stats.frames, 1):.2f} trunks/frame, "

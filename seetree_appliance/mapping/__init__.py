@@ -9,6 +9,7 @@
 - `build`     `build_map`: the whole chain; `seetree map build`
 - `compare`   a built map against the truth: found, spurious, position and width errors
 - `update`    `update_map`: re-estimate a map from a later drive; `seetree map update`
+- `plots`     the built map's errors against the truth, as a PNG
 
 docs/mapping.md describes the method and its figures.
 """
