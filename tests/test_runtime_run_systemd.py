@@ -26,7 +26,8 @@ def _config(tmp_path: Path, segment_s: float = 60.0) -> Path:
     text = text.replace('model = "models/trunks.onnx"', f'model = "{REPO / "models/trunks.onnx"}"')
     text = text.replace('directory = "out/recordings"', f'directory = "out/recordings"\nsegment_s = {segment_s}\n'
                                                           f'max_total_mb = 4096.0')
-    text += "\n[watchdog]\nloop_stale_s = 1.0\nrequired_sensors = \"camera,imu\"\n"
+    # the product default: only the camera must be fresh (an IMU that is late to answer is not a hang)
+    text += "\n[watchdog]\nloop_stale_s = 1.0\n"
     text = text.replace("port = 10110", "port = 0").replace("port = 8080", "port = 0")  # free ports
     path = tmp_path / "seetree.toml"
     path.write_text(text)

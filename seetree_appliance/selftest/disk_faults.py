@@ -174,7 +174,13 @@ def _verdict(ctx: FaultContext) -> str | None:
             got = read_checkpoint(cp_path, app.map, 1e9)
             if got.reason != OK:
                 lost.append(f"the checkpoint was damaged ({got.reason}: {got.detail})")
+    # A temporary file may be a write in flight (the filter loop checkpoints meanwhile): only one
+    # still there after a later write has completed is left over.
     left = sorted(p.name for p in cp_path.parent.glob(f".{cp_path.name}.*.tmp"))
+    if left:
+        writes = cp.writes
+        wait_for(lambda: cp.writes > writes, CHECKPOINT_LIMIT_S, ctx.stop)
+        left = sorted(name for name in left if (cp_path.parent / name).exists())
     if left:
         problems.append(f"temporary checkpoint files left: {', '.join(left)}")
     if c1["cp_errors"] == c0["cp_errors"]:
