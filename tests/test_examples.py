@@ -140,7 +140,11 @@ def test_notebook_runs_and_matches_the_script(tmp_path, script_run):
                        kernel_spec_manager=KernelSpecManager(kernel_dirs=[str(tmp_path / "kernels")]))
     nb = nbformat.read(NOTEBOOK, as_version=4)
     # Runs every cell in examples/ (as Jupyter does); a cell that raises fails the test here.
-    NotebookClient(nb, km=km, timeout=240, resources={"metadata": {"path": str(EXAMPLES)}}).execute()
+    try:
+        NotebookClient(nb, km=km, timeout=240, resources={"metadata": {"path": str(EXAMPLES)}}).execute()
+    finally:  # nbclient leaves a kernel it was handed running (it only stops its own): stop it
+        if km.has_kernel:
+            km.shutdown_kernel(now=True)
 
     text, markdown, pngs = [], [], 0
     for cell in nb.cells:
