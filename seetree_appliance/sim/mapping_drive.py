@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import math
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -39,7 +38,7 @@ import numpy as np
 from seetree_appliance.errors import DataError
 from seetree_appliance.orchard.model import OrchardMap
 from seetree_appliance.sim.config import GnssConfig, SimConfig
-from seetree_appliance.sim.trajectory import TURN, Trajectory, headland_turn, row_traversal, wrap_angle
+from seetree_appliance.sim.trajectory import Trajectory, headland_turn, join_pieces, row_traversal
 from seetree_appliance.sim.world import World
 
 LIGHTINGS = ("sun", "shade", "overcast", "mixed")
@@ -128,41 +127,8 @@ def route_trajectory(world: World, legs: list[tuple[int, int]], rng: np.random.G
         last = k == len(legs) - 2
         lead_out = (bl.end_u_m - bl.start_u_m + clear) if last else lead_out_m
         pieces.append(headland_turn(world, a, b, rng, lead_in_m=lead_in, lead_out_m=lead_out, end=da, config=config))
-    return _join(world, pieces, legs)
-
-
-def _join(world: World, pieces: list[Trajectory], legs) -> Trajectory:
-    """Times and distances run on; each piece is bent onto the end of the one before over its
-    first metres (a cubic Hermite offset), as trajectory.serpentine_drive does."""
-    blend_m = 3.0
-    t_parts, x_parts, y_parts, v_parts, d_parts = [], [], [], [], []
-    for i, p in enumerate(pieces):
-        x, y = p.x_m.copy(), p.y_m.copy()
-        t, d = p.t_s.copy(), p.cumulative_distance_m.copy()
-        v = p.v_mps
-        if i:
-            x0, y0 = x_parts[-1][-1], y_parts[-1][-1]
-            h_end = math.atan2(y0 - y_parts[-1][-2], x0 - x_parts[-1][-2])
-            h_start = math.atan2(y[1] - y[0], x[1] - x[0])
-            w = np.clip(d / blend_m, 0.0, 1.0)
-            h00, h10 = 2 * w**3 - 3 * w**2 + 1, w**3 - 2 * w**2 + w
-            x = x + (x0 - x[0]) * h00 + (math.cos(h_end) - math.cos(h_start)) * blend_m * h10
-            y = y + (y0 - y[0]) * h00 + (math.sin(h_end) - math.sin(h_start)) * blend_m * h10
-            t, x, y, d, v = t[1:] - t[0] + t_parts[-1][-1], x[1:], y[1:], d[1:] + d_parts[-1][-1], v[1:]
-        t_parts.append(t)
-        x_parts.append(x)
-        y_parts.append(y)
-        v_parts.append(v)
-        d_parts.append(d)
-    t, x, y = np.concatenate(t_parts), np.concatenate(x_parts), np.concatenate(y_parts)
-    heading = np.unwrap(np.arctan2(np.gradient(y), np.gradient(x)))
-    arrays = dict(t_s=t, x_m=x, y_m=y, heading_rad=wrap_angle(heading), v_mps=np.concatenate(v_parts),
-                  yaw_rate_rps=np.gradient(heading, t), alley=world.alley_at(np.column_stack([x, y])),
-                  cumulative_distance_m=np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))]))
-    for arr in arrays.values():
-        arr.setflags(write=False)
     label = "mapping drive " + ", ".join(f"{a}{'+' if d > 0 else '-'}" for a, d in legs)
-    return Trajectory(**arrays, kind=TURN, from_alley=legs[0][0], to_alley=legs[-1][0], direction=1, label=label)
+    return join_pieces(world, pieces, from_alley=legs[0][0], to_alley=legs[-1][0], label=label)
 
 
 def drive_config(true_sim: SimConfig, spec: MappingDriveSpec) -> SimConfig:

@@ -299,14 +299,21 @@ def serpentine_drive(world: World, rng: np.random.Generator, n_rows: int = 5,
         pieces.append(headland_turn(world, a, b, rng, lead_in_m=lead_in,
                                     lead_out_m=(bl.end_u_m - bl.start_u_m) if last else lead_out_m, end=end))
         end = -end
-    # Join the pieces: times and distances run on; each later piece is bent onto the end of the one
-    # before over its first BLEND_M metres (a cubic Hermite offset that matches position and direction
-    # at the joint and fades to nothing), so the path, its heading and yaw rate stay continuous.
-    blend_m = 3.0
+    return join_pieces(world, pieces, from_alley=alleys[0], to_alley=alleys[-1],
+                       label=f"serpentine alleys {alleys[0]}..{alleys[-1]} ({n_rows} rows, {n_rows - 1} turns)")
+
+
+def join_pieces(world: World, pieces: list[Trajectory], *, from_alley: int, to_alley: int, label: str,
+                blend_m: float = 3.0) -> Trajectory:
+    """One continuous trajectory from consecutive pieces: times and distances run on, and each
+    later piece is bent onto the end of the one before over its first `blend_m` metres (a cubic
+    Hermite offset that matches position and direction at the joint and fades to nothing), so the
+    path, its heading and yaw rate stay continuous."""
     t_parts, x_parts, y_parts, v_parts, d_parts = [], [], [], [], []
     for i, p in enumerate(pieces):
         x, y = p.x_m.copy(), p.y_m.copy()
         t, d = p.t_s.copy(), p.cumulative_distance_m.copy()
+        v = p.v_mps
         if i:
             x0, y0 = x_parts[-1][-1], y_parts[-1][-1]
             h_end = math.atan2(y0 - y_parts[-1][-2], x0 - x_parts[-1][-2])
@@ -315,10 +322,7 @@ def serpentine_drive(world: World, rng: np.random.Generator, n_rows: int = 5,
             h00, h10 = 2 * w**3 - 3 * w**2 + 1, w**3 - 2 * w**2 + w
             x = x + (x0 - x[0]) * h00 + (math.cos(h_end) - math.cos(h_start)) * blend_m * h10
             y = y + (y0 - y[0]) * h00 + (math.sin(h_end) - math.sin(h_start)) * blend_m * h10
-            t, x, y, d = t[1:] - t[0] + t_parts[-1][-1], x[1:], y[1:], d[1:] + d_parts[-1][-1]
-            v = p.v_mps[1:]
-        else:
-            v = p.v_mps
+            t, x, y, d, v = t[1:] - t[0] + t_parts[-1][-1], x[1:], y[1:], d[1:] + d_parts[-1][-1], v[1:]
         t_parts.append(t)
         x_parts.append(x)
         y_parts.append(y)
@@ -331,5 +335,4 @@ def serpentine_drive(world: World, rng: np.random.Generator, n_rows: int = 5,
                   cumulative_distance_m=np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))]))
     for arr in arrays.values():
         arr.setflags(write=False)
-    return Trajectory(**arrays, kind=TURN, from_alley=alleys[0], to_alley=alleys[-1], direction=1,
-                      label=f"serpentine alleys {alleys[0]}..{alleys[-1]} ({n_rows} rows, {n_rows - 1} turns)")
+    return Trajectory(**arrays, kind=TURN, from_alley=from_alley, to_alley=to_alley, direction=1, label=label)
