@@ -568,19 +568,20 @@ def _base_config(d: Path, recordings: Path) -> str:
     return text.replace(f'directory = "{current}"', f'directory = "{recordings}"', 1)
 
 
+def _file_case(bad: BadFile, recordings: Path, key_line: str, key: str):
+    """A refusal case: the base config with the line matching `key_line` pointing `key` at the bad file."""
+    def make(d: Path) -> tuple[Path, Path]:
+        path = bad.make(d)
+        cfg = d / "seetree.toml"
+        cfg.write_text(re.sub(key_line, f'{key} = "{path}"', _base_config(d, recordings), count=1))
+        return cfg, path
+    return bad.label, make, bad.words
+
+
 def _malformed_map(ctx: FaultContext) -> ScenarioResult:
     recordings = ctx.tmp / "malformed_map" / "recordings"
-
-    def case(bad: BadFile):
-        def make(d: Path) -> tuple[Path, Path]:
-            path = bad.make(d)
-            cfg = d / "seetree.toml"
-            text = _base_config(d, recordings)
-            cfg.write_text(re.sub(r'(?m)^path = "[^"]*/maps/[^"]*"', f'path = "{path}"', text, count=1))
-            return cfg, path
-        return bad.label, make, bad.words
-
-    return _refusals(ctx, "malformed_map", [case(b) for b in BAD_MAPS])
+    return _refusals(ctx, "malformed_map",
+                     [_file_case(b, recordings, r'(?m)^path = "[^"]*/maps/[^"]*"', "path") for b in BAD_MAPS])
 
 
 def _malformed_config(ctx: FaultContext) -> ScenarioResult:
@@ -602,17 +603,8 @@ def _malformed_config(ctx: FaultContext) -> ScenarioResult:
 
 def _wrong_shape_model(ctx: FaultContext) -> ScenarioResult:
     recordings = ctx.tmp / "wrong_shape_model" / "recordings"
-
-    def case(bad: BadFile):
-        def make(d: Path) -> tuple[Path, Path]:
-            path = bad.make(d)
-            cfg = d / "seetree.toml"
-            text = _base_config(d, recordings)
-            cfg.write_text(re.sub(r'(?m)^model = "[^"]*"', f'model = "{path}"', text, count=1))
-            return cfg, path
-        return bad.label, make, bad.words
-
-    return _refusals(ctx, "wrong_shape_model", [case(b) for b in BAD_MODELS])
+    return _refusals(ctx, "wrong_shape_model",
+                     [_file_case(b, recordings, r'(?m)^model = "[^"]*"', "model") for b in BAD_MODELS])
 
 
 SCENARIOS: dict[str, LiveScenario | StandaloneScenario] = {s.name: s for s in (
