@@ -24,11 +24,9 @@ def test_kill_9_while_recording_loses_only_the_last_flush(process_results):
     assert r.localization_kept, r.detail  # a converged checkpoint survived the kill
 
 
-# Known miss, not hidden: on the quiet 2-core VM (2026-12-13 20:26-20:29 UTC) two of three runs had
-# one converged estimate just after the restart 0.547 m (and 0.552 m in a loaded CI run) from the
-# truth, against 0.5 m. Issue #8 stays open on it (docs/reliability.md, "Known miss").
-@pytest.mark.xfail(reason="the restart from the checkpoint briefly converges up to 0.55 m off (limit 0.5 m)",
-                   strict=False)
+# Was a known miss (2026-12-13, fifth session): one converged estimate just after the restart
+# 0.547-0.552 m off. The 2 m start square let two modes one tree apart pass as one cluster; the
+# filter's spread test (convergence.max_sd_m) now holds convergence back until one is left.
 def test_a_restart_resumes_from_the_checkpoint_and_is_localized_in_time(process_results):
     r = process_results["process_restart_from_checkpoint"]
     assert r.survived, r.detail

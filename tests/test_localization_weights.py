@@ -225,8 +225,28 @@ def test_a_competing_hypothesis_with_real_weight_vetoes_convergence():
     assert resampling.is_converged(x, y, th, w2 / w2.sum(), Convergence(tail_mass=0.005))
 
 
+def test_a_core_holding_two_trees_modes_is_not_converged(block_map):
+    """Two modes one tree (1 m) apart, smeared into one connected run of bins, pass the cluster
+    test; their mean lies between the trees. The spread test (max_sd_m) holds convergence back
+    until one mode is left. (The restart from a checkpoint converged 0.55 m off this way.)"""
+    rng = np.random.default_rng(4)
+    cx, cy = block_map.xy_m.mean(axis=0) + np.array([0.3, 5.2])
+    poses = np.column_stack([rng.uniform(cx - 0.6, cx + 0.6, 4000), rng.normal(cy, 0.03, 4000),
+                             rng.normal(0.0, 0.01, 4000)])
+    loose = FilterParams(min_clearance_m=0.0, convergence=Convergence(max_sd_m=0.0))
+    strict = FilterParams(min_clearance_m=0.0, convergence=Convergence(max_sd_m=0.25))
+    assert _filter_with_particles(block_map, poses, loose).check_convergence()
+    pf = _filter_with_particles(block_map, poses, strict)
+    assert pf.core_spread_m() == pytest.approx(1.2 / math.sqrt(12), rel=0.05)
+    assert not pf.check_convergence()
+    tight = poses.copy()
+    tight[:, 0] = rng.normal(cx, 0.05, 4000)
+    assert _filter_with_particles(block_map, tight, strict).check_convergence()
+    assert FilterParams().convergence.max_sd_m == 0.25  # the default holds it back too
+
+
 def test_converged_cloud_resamples_to_the_lower_floor(block_map):
-    """The 5000-particle floor protects competing hypotheses; a converged cloud drops to 1000."""
+    """The 15,000-particle floor protects competing hypotheses; a converged cloud drops to 1000."""
     params = FilterParams()
     pf = ParticleFilter(block_map, params, np.random.default_rng(3))
     cx, cy = block_map.xy_m.mean(axis=0) + np.array([0.0, 5.0])

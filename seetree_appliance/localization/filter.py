@@ -187,7 +187,25 @@ class ParticleFilter:
             self.converged = False
         else:
             self.converged = resampling.is_converged(self.x, self.y, self.th, w, self.params.convergence)
+            if self.converged and self.params.convergence.max_sd_m > 0:
+                self.converged = self.core_spread_m(w) <= self.params.convergence.max_sd_m
         return self.converged
+
+    def core_spread_m(self, w: np.ndarray | None = None) -> float:
+        """Standard deviation along the longer principal axis of the core's weighted positions."""
+        w = self.weights() if w is None else w
+        sel = self._core_cluster(w)
+        ws = w[sel]
+        total = float(ws.sum())
+        if total <= 0:
+            return math.inf
+        ws = ws / total
+        dx = self.x[sel] - float(np.dot(ws, self.x[sel]))
+        dy = self.y[sel] - float(np.dot(ws, self.y[sel]))
+        sxx, syy, sxy = float(np.dot(ws, dx * dx)), float(np.dot(ws, dy * dy)), float(np.dot(ws, dx * dy))
+        # Largest eigenvalue of [[sxx, sxy], [sxy, syy]].
+        half_trace = 0.5 * (sxx + syy)
+        return math.sqrt(max(half_trace + math.sqrt(max(half_trace ** 2 - (sxx * syy - sxy * sxy), 0.0)), 0.0))
 
     def update(self, obs_xy_m: np.ndarray, obs_width_m: np.ndarray, obs_is_post: np.ndarray,
                imu_heading_rad: float | None = None) -> bool:

@@ -135,8 +135,10 @@ class Resampling:
     kld_delta: float = 0.05
     # Floors on the resampled set. While the cloud is still multimodal, a KLD size of ~1000 leaves a
     # minority hypothesis (often the true one) a few dozen particles and resampling noise can
-    # end it; once one cluster holds the weight, 1000 track it well.
-    min_particles: int = 5000
+    # end it; once one cluster holds the weight, 1000 track it well. At 5000 the true pose, which
+    # the trunks favoured by 27-41 log units over the alias the filter chose, still lost all its
+    # particles on the hardest 900 m2 starts (docs/localization.md).
+    min_particles: int = 15_000
     min_particles_converged: int = 1000
     max_particles: int = 400_000
     # Resample only when the effective sample size falls below this fraction of N: resampling
@@ -157,6 +159,10 @@ class Convergence:
     bin_heading_rad: float = math.radians(10.0)
     max_bins: int = 16
     tail_mass: float = 0.01
+    # The core's weighted position spread (its longer principal axis) must also be at most this.
+    # Sixteen 0.5 m bins can hold two modes one tree (1 m) apart; their mean lies between the
+    # trees. 0: no spread test.
+    max_sd_m: float = 0.25
 
 
 @dataclass(frozen=True)
