@@ -5,6 +5,9 @@ from __future__ import annotations
 import os
 import time
 
+# The default --odometry, in its order: each trial's seed holds its source's index in this list.
+DEFAULT_ODOMETRY = ("wheel", "wheel_imu", "visual", "gnss")
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -17,7 +20,7 @@ def register(subparsers) -> None:
     p.add_argument("--trials", type=int, default=20, help="trials per start location or turn (default 20)")
     p.add_argument("--turns", type=int, default=43, help="headland turns (default 43)")
     p.add_argument("--traversals", type=int, default=12, help="full-row traversals to start from (default 12)")
-    p.add_argument("--odometry", default="wheel,wheel_imu,visual,gnss",
+    p.add_argument("--odometry", default=",".join(DEFAULT_ODOMETRY),
                    help="comma-separated sources (default: all four)")
     p.add_argument("--scenarios", default="in_row_900,in_row_100,turns",
                    help="comma-separated: in_row_900, in_row_100, turns")
