@@ -11,6 +11,7 @@ survives a power cut (not every file system allows that; it is then skipped).
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import stat
@@ -23,15 +24,28 @@ from seetree_appliance.errors import SeeTreeError
 NEW_FILE_MODE = 0o644  # mkstemp makes files 0600; maps, configs and reports are shared documents
 
 
+# Fault injection (the selftest's disk scenarios): errnos a read-only file system or a refused
+# directory raises when the temporary file is created; any other errno (ENOSPC, EDQUOT) is
+# raised at the write, as a full disk or a quota would.
+_FAULTS_AT_CREATE = (errno.EROFS, errno.EACCES, errno.EPERM)
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, follow_symlinks: bool = True,
-                       new_file_mode: int | None = NEW_FILE_MODE, temp_suffix: str = ".tmp") -> Path:
+                       new_file_mode: int | None = NEW_FILE_MODE, temp_suffix: str = ".tmp",
+                       fault: int | None = None) -> Path:
     """Replace `path` with `data` atomically and return the path written. A symbolic link is
     followed (the file it names is replaced) unless `follow_symlinks` is False. An existing
     file keeps its mode; a new one gets `new_file_mode` (None: private, 0600). On any error the
-    temporary file is removed and the OSError raised."""
+    temporary file is removed and the OSError raised. `fault` (an errno) fails the write the way
+    that disk would, for fault injection."""
     target = Path(os.path.realpath(path)) if follow_symlinks else Path(os.path.abspath(path))
+    if fault in _FAULTS_AT_CREATE:
+        raise OSError(fault, os.strerror(fault), str(target.parent))
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=temp_suffix, dir=target.parent)
     try:
+        if fault is not None:
+            os.close(fd)
+            raise OSError(fault, os.strerror(fault), tmp)
         try:
             mode = stat.S_IMODE(os.stat(target).st_mode)
         except FileNotFoundError:

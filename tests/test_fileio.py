@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import stat
@@ -57,3 +58,14 @@ def test_json_reports_create_folders_and_fail_with_the_file_named(tmp_path):
     with pytest.raises(SeeTreeError, match=r"a_file/summary\.json: could not write the summary"):
         fileio.write_json_file(blocker / "summary.json", {}, what="the summary")
     assert blocker.read_text() == "x"
+
+
+@pytest.mark.parametrize("code", [errno.EROFS, errno.ENOSPC, errno.EDQUOT])
+def test_an_injected_fault_raises_that_errno_and_leaves_the_old_file_and_no_temporary(tmp_path, code):
+    target = tmp_path / "pose.json"
+    fileio.atomic_write_bytes(target, b"old")
+    with pytest.raises(OSError) as info:
+        fileio.atomic_write_bytes(target, b"new", fault=code)
+    assert info.value.errno == code
+    assert target.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pose.json"]

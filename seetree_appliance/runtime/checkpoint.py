@@ -22,13 +22,11 @@ Pure logic plus file I/O; no threads.
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
 import logging
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +34,7 @@ from typing import Any, Mapping
 
 from seetree_appliance import tomlschema
 from seetree_appliance.errors import ConfigError
+from seetree_appliance.fileio import atomic_write_bytes
 from seetree_appliance.orchard.model import OrchardMap
 
 logger = logging.getLogger("seetree.runtime.checkpoint")
@@ -199,41 +198,14 @@ def checkpoint_json(pose: CheckpointPose, orchard_map: OrchardMap,
 
 def write_checkpoint(path: str | os.PathLike, pose: CheckpointPose, orchard_map: OrchardMap,
                      identity: Mapping[str, Any] | None = None, *, fault: int | None = None) -> None:
-    """Write the checkpoint atomically: temp file in the same directory, write, flush, fsync,
-    os.replace over `path`, fsync the directory. Raises OSError (the temp file is removed);
-    `Checkpointer` catches and logs it. `fault` (an errno, fault injection) fails it as that
-    disk would: EROFS at the temp file's creation, anything else (ENOSPC, EDQUOT) at its write."""
-    path = os.fspath(path)
-    text = checkpoint_json(pose, orchard_map, identity)
-    directory = os.path.dirname(os.path.abspath(path))
-    if fault in (errno.EROFS, errno.EACCES, errno.EPERM):
-        raise OSError(fault, os.strerror(fault), directory)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=TEMP_SUFFIX, dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            if fault is not None:
-                raise OSError(fault, os.strerror(fault), tmp)
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    _fsync_directory(directory)
-
-
-def _fsync_directory(directory: str) -> None:
-    """Make the rename itself durable (the directory entry)."""
-    flags = os.O_RDONLY | getattr(os, "O_DIRECTORY", 0)
-    dfd = os.open(directory, flags)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
+    """Write the checkpoint atomically (`fileio.atomic_write_bytes`: temp file in the same
+    directory, write, flush, fsync, os.replace over `path`, fsync the directory). Raises OSError
+    (the temp file is removed); `Checkpointer` catches and logs it. `fault` (an errno, fault
+    injection) fails it as that disk would: EROFS at the temp file's creation, anything else
+    (ENOSPC, EDQUOT) at its write. The file stays private (0600) and a symbolic link at `path`
+    is replaced, not followed."""
+    atomic_write_bytes(path, checkpoint_json(pose, orchard_map, identity).encode("utf-8"), follow_symlinks=False,
+                       new_file_mode=None, temp_suffix=TEMP_SUFFIX, fault=fault)
 
 
 def remove_stale_temps(path: str | os.PathLike) -> int:
