@@ -2,6 +2,7 @@
 never half of either.
 
     atomic_write_bytes(path, data)        # raises OSError; the caller words the error
+    file_sha256(path)                     # a file's digest (maps, models in recordings and caches)
     write_json_file(path, obj, what="the summary")   # raises SeeTreeError naming the file
 
 The sequence: a temporary file beside the target (same file system, so the rename is atomic),
@@ -12,6 +13,7 @@ survives a power cut (not every file system allows that; it is then skipped).
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import os
 import stat
@@ -79,6 +81,15 @@ def fsync_directory(directory: str | os.PathLike, *, strict: bool = True) -> Non
     except OSError:
         if strict:
             raise
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes, read in 1 MiB blocks (maps, models). Raises OSError."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def write_json_file(path: str | os.PathLike, obj: Any, *, what: str = "the output") -> Path:

@@ -69,3 +69,14 @@ def test_an_injected_fault_raises_that_errno_and_leaves_the_old_file_and_no_temp
     assert info.value.errno == code
     assert target.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["pose.json"]
+
+
+def test_file_sha256_reads_past_one_block_and_raises_for_a_missing_file(tmp_path):
+    import hashlib
+
+    data = bytes(range(256)) * 5000  # 1.28 MB: more than one 1 MiB block
+    f = tmp_path / "model.onnx"
+    f.write_bytes(data)
+    assert fileio.file_sha256(f) == hashlib.sha256(data).hexdigest()
+    with pytest.raises(FileNotFoundError):
+        fileio.file_sha256(tmp_path / "missing.onnx")

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from seetree_appliance.errors import DataError
+from seetree_appliance.fileio import file_sha256
 from seetree_appliance.evaluation.rundata import RunData
 from seetree_appliance.sim.config import CameraConfig, SimConfig
 from seetree_appliance.sim.run import SimRun
@@ -206,14 +207,6 @@ def _run_poses(sim: SimRun, cam: CameraConfig) -> np.ndarray:
     return np.column_stack([p["cam_x_m"], p["cam_y_m"], p["cam_yaw_rad"]])
 
 
-def _file_digest(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def cache_key(map_digest: str, sim_config: SimConfig, seed: int, run: RunData, settings: PerceptionSettings,
               model_digest: str | None) -> str:
     """Digest of everything that decides one drive's rendered observations."""
@@ -272,8 +265,8 @@ def render_observations(world, sims: list[SimRun], runs: list[RunData], sim_conf
         raise DataError(f"--model {settings.model_path}: no such file. `make model` trains and writes "
                         "models/trunks.onnx; or pass --observations rendered-masks to use the renderer's masks.")
     needed = set(range(len(runs))) if needed is None else set(needed)
-    model_digest = _file_digest(settings.model_path) if settings.mode == "rendered" else None
-    map_digest = _file_digest(map_path)
+    model_digest = file_sha256(settings.model_path) if settings.mode == "rendered" else None
+    map_digest = file_sha256(map_path)
     cache = Path(cache_dir) if cache_dir else None
     if cache is not None:
         try:

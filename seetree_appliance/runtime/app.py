@@ -484,16 +484,13 @@ def gnss_supervision(orchard_map, cfg: AppConfig, sensors: tuple[str, ...], odom
 
 
 def file_sha256(path: str) -> str:
-    import hashlib
+    """fileio.file_sha256, or "" when the file cannot be read (the recording's metadata says so)."""
+    from seetree_appliance.fileio import file_sha256 as digest
 
-    h = hashlib.sha256()
     try:
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
+        return digest(path)
     except OSError:
         return ""
-    return h.hexdigest()
 
 
 def recording_metadata(cfg: AppConfig, source: str, assembled_s: float) -> dict[str, str]:

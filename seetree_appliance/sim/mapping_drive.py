@@ -27,7 +27,6 @@ nothing is dropped however slow the renderer is.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -36,6 +35,7 @@ from typing import Callable
 import numpy as np
 
 from seetree_appliance.errors import DataError
+from seetree_appliance.fileio import file_sha256
 from seetree_appliance.orchard.model import OrchardMap
 from seetree_appliance.sim.config import GnssConfig, SimConfig
 from seetree_appliance.sim.trajectory import Trajectory, headland_turn, join_pieces, row_traversal
@@ -190,14 +190,6 @@ def _orientations(imu):
     return out
 
 
-def _file_sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def write_mapping_drive(true_map: OrchardMap, out_dir: str | Path, spec: MappingDriveSpec | None = None,
                         sim_config: SimConfig | None = None, map_path: str | None = None,
                         progress: Callable[[int, int], None] | None = None) -> DriveSummary:
@@ -241,7 +233,7 @@ def write_mapping_drive(true_map: OrchardMap, out_dir: str | Path, spec: Mapping
             "simulation": "seetree sim mapping-drive", "sim_seed": str(spec.seed), "sim_legs": traj.label,
             "sim_spec": repr(dataclasses.asdict(spec))}
     if map_path:
-        meta.update(map_path=str(map_path), map_sha256=_file_sha256(map_path))
+        meta.update(map_path=str(map_path), map_sha256=file_sha256(map_path))
     settings = RecordingSettings(directory=str(out), segment_s=300.0, segment_mb=2048.0, max_total_mb=1.0e8,
                                  min_free_mb=256.0, frame_queue=64, foxglove_views=True)
     recorder = Recorder(out, settings, clock_ns=lambda: now_ns[0], wall_ns=lambda: START_WALL_NS + now_ns[0],
