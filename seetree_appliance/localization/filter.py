@@ -186,15 +186,21 @@ class ParticleFilter:
                                                                      self.params.convergence):
             self.converged = False
         else:
-            self.converged = resampling.is_converged(self.x, self.y, self.th, w, self.params.convergence)
-            if self.converged and self.params.convergence.max_sd_m > 0:
-                self.converged = self.core_spread_m(w) <= self.params.convergence.max_sd_m
+            cfg = self.params.convergence
+            cells = resampling.core_cells(self.x, self.y, self.th, w, cfg)
+            self.converged = resampling.cells_form_one_cluster(cells, cfg)
+            if self.converged and cfg.max_sd_m > 0:
+                self.converged = self.core_spread_m(w, cells) <= cfg.max_sd_m
         return self.converged
 
-    def core_spread_m(self, w: np.ndarray | None = None) -> float:
-        """Standard deviation along the longer principal axis of the core's weighted positions."""
+    def core_spread_m(self, w: np.ndarray | None = None, cells: np.ndarray | None = None) -> float:
+        """Standard deviation along the longer principal axis of the core's weighted positions
+        (`cells`: the core's bins when already found)."""
         w = self.weights() if w is None else w
-        sel = self._core_cluster(w)
+        if cells is None:
+            sel = self._core_cluster(w)
+        else:
+            sel = resampling.in_cells(self.x, self.y, self.th, cells, self.params.convergence)
         ws = w[sel]
         total = float(ws.sum())
         if total <= 0:

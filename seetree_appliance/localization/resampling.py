@@ -123,7 +123,11 @@ def in_cells(x, y, th, cells: np.ndarray, cfg: Convergence) -> np.ndarray:
 
 def is_converged(x, y, th, weights, cfg: Convergence) -> bool:
     """The weight's core is one connected cluster of no more than cfg.max_bins bins."""
-    cells = core_cells(x, y, th, weights, cfg)
+    return cells_form_one_cluster(core_cells(x, y, th, weights, cfg), cfg)
+
+
+def cells_form_one_cluster(cells: np.ndarray, cfg: Convergence) -> bool:
+    """`is_converged` on core cells already found (`core_cells`)."""
     if len(cells) == 0 or len(cells) > cfg.max_bins:
         return False
     return len(connected_components(cells, n_heading_bins(cfg.bin_heading_rad))) == 1
