@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{odometry}:{start_id}:{trial} ({run.name}, frame {task.start_frame}): "
               f"{'success' if res.success else 'FAILED'}, {res.error_m:.2f} m off after {res.distance_m or 0:.2f} m; "
               f"alias offset ({offset[0]:.2f}, {offset[1]:.2f}) m, {math.degrees(dheading):.1f} deg")
-        probe = ParticleFilter(ev.orchard_map, params, np.random.default_rng(0), grid=grid)
+        probe = ParticleFilter(ev.orchard_map, params, np.random.default_rng(0), grid=grid, view_table=pf.view_table)
         use_imu = USES_IMU[odometry] and run.imu_heading_rad is not None
         diff, steps = 0.0, []
         for k in range(task.start_frame + 1, k_end + 1):

@@ -9,7 +9,7 @@ The saved pose lies up to `--behind-m` (the checkpoint's `move_write_m`, 0.5 m) 
 along the heading, plus 0.1 m and 2 degrees of estimate error. The filter then runs 300 frames
 (30 s) of a simulated demo-orchard traversal. The verdict is the selftest's
 (`process_restart_from_checkpoint`): the worst error of any converged estimate, which must stay
-within 0.5 m. Runs in one process, about 1 s per restart and variant.
+within 0.5 m. Runs in one process.
 """
 
 from __future__ import annotations
@@ -61,9 +61,11 @@ def main(argv: list[str] | None = None) -> int:
     n0 = int(DENSITY_PER_M2 * SIDE_M * SIDE_M)
     for spec in variants:
         worst, first = [], []
+        # One filter per variant, re-seeded per restart (its view table is built once, as in
+        # the evaluation's workers); initialize() resets its state.
+        pf = ParticleFilter(ev.orchard_map, params_with(args.odometry, spec), np.random.default_rng(0), grid=grid)
         for i, (run, k0, behind_m, err_xy, err_h) in enumerate(tqdm(restarts, desc=spec, leave=False)):
-            pf = ParticleFilter(ev.orchard_map, params_with(args.odometry, spec), np.random.default_rng([9, i]),
-                                grid=grid)
+            pf.rng = np.random.default_rng([9, i])
             h = float(run.truth_heading_rad[k0])
             saved = run.truth_xy_m[k0] - behind_m * np.array([math.cos(h), math.sin(h)]) + err_xy
             pf.initialize(StartArea(saved[0], saved[1], SIDE_M, SIDE_M, h, h + err_h, HEADING_RANGE_RAD, False), n0)

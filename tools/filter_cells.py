@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import multiprocessing as mp
 import sys
 import time
 from dataclasses import replace
@@ -26,7 +25,6 @@ import numpy as np
 from seetree_appliance.evaluation import protocol, setup
 from seetree_appliance.cli.eval_cmd import DEFAULT_ODOMETRY
 from seetree_appliance.localization.params import FilterParams
-from seetree_appliance.orchard.nearest import GridIndex
 
 
 def params_with(odometry: str, spec: str) -> FilterParams:
@@ -74,16 +72,10 @@ def main(argv: list[str] | None = None) -> int:
                          ("in_row_900", "in_row_100"), world_map_path=args.world_map)
     tasks = [t for t in ev.tasks if t.scenario == args.scenario and (t.odometry, t.start_id) in cells]
     print(f"{len(tasks)} trials in {len(cells)} cells ({ev.title})", flush=True)
-    grid = GridIndex.build(ev.orchard_map.xy_m)
     for spec in variants:
         t0 = time.monotonic()
-        protocol._SHARED.clear()
-        protocol._SHARED.update(map=ev.orchard_map, grid=grid, runs=ev.runs,
-                                params=lambda odometry, spec=spec: params_with(odometry, spec))
-        workers = args.workers or mp.cpu_count()
-        with mp.get_context("fork").Pool(workers) as pool:
-            results = list(pool.imap_unordered(protocol._run_task, tasks, chunksize=2))
-        protocol._SHARED.clear()
+        results = protocol.run_tasks(ev.orchard_map, ev.runs, tasks, ev.config, workers=args.workers,
+                                     params_for=lambda odometry, spec=spec: params_with(odometry, spec)).trials
         by_cell = collections.defaultdict(list)
         for r in results:
             by_cell[(r.odometry, r.start_id)].append(r)
