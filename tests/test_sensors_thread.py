@@ -137,3 +137,67 @@ def test_stop_aborts_an_open_in_progress():
     assert src.opening.wait(2.0)
     assert t.stop(timeout_s=1.0) and not t.alive
     assert src.aborted.is_set()
+
+
+class HotplugSource(ScriptedSource):
+    """A device on a path: absent until the test plugs it in; opens fail while it is absent.
+    `plug_during_open` plugs it in inside the failing open (it came back mid-open)."""
+
+    def __init__(self, plug_during_open: bool = False) -> None:
+        super().__init__()
+        self.there = False
+        self.plug_during_open = plug_during_open
+        self.failed = threading.Event()
+
+    def present(self) -> bool:
+        return self.there
+
+    def open(self, clock) -> None:
+        self.opens += 1
+        if not self.there:
+            if self.plug_during_open:
+                self.there = True
+            self.failed.set()
+            raise DeviceError("hotplug", "no such port")
+
+
+def test_a_device_that_comes_back_is_opened_at_once_not_after_the_backoff():
+    src = HotplugSource()
+    t = SensorThread(src, backoff_initial_s=60.0, backoff_max_s=60.0).start()
+    try:
+        assert src.failed.wait(2.0)  # the first open failed: a 60 s backoff has begun
+        src.there = True  # the cable goes back in
+        assert t.wait_opened(5.0), "the backoff was not cut short when the device came back"
+        assert src.opens == 2 and t.stats()["hotplugs"] == 1
+    finally:
+        t.stop()
+
+
+def test_a_device_that_came_back_during_the_failed_open_is_retried_at_once():
+    src = HotplugSource(plug_during_open=True)
+    t = SensorThread(src, backoff_initial_s=60.0, backoff_max_s=60.0).start()
+    try:
+        assert t.wait_opened(5.0)
+        assert src.opens == 2
+    finally:
+        t.stop()
+
+
+def test_without_a_presence_check_the_backoff_runs_its_course():
+    src = ScriptedSource(fail_opens=1)
+    t = SensorThread(src, backoff_initial_s=60.0, backoff_max_s=60.0).start()
+    try:
+        assert not t.wait_opened(0.5)  # the 60 s backoff is still running
+        assert src.opens == 1
+    finally:
+        assert t.stop(timeout_s=1.0)
+
+
+def test_port_presence_is_known_only_for_paths(tmp_path):
+    from seetree_appliance.sensors.thread import port_present
+
+    node = tmp_path / "ttyACM0"
+    assert port_present(str(node)) is False
+    node.write_text("")
+    assert port_present(str(node)) is True
+    assert port_present("socket://127.0.0.1:2947") is None and port_present("COM3") is None

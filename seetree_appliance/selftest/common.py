@@ -111,19 +111,45 @@ class Watch:
         self.app = app
         self.lock = threading.Lock()
         self.rows: list[tuple[float, int, bool, float | None]] = []  # (t, seq, converged, error)
+        self.info: dict[int, dict] = {}  # seq -> the error's make-up (see describe)
         self.unsubscribe = app.hub.subscribe(self._on)
 
     def _on(self, s) -> None:
         now = time.monotonic()
         err = None
+        info = None
         if s.x_m is not None:
-            truth = self.app.truth_xy_at(now)
+            truth = self.app.sim_truth_at(now)
             if truth is not None:
-                err = math.hypot(s.x_m - truth[0], s.y_m - truth[1])
+                dx, dy = s.x_m - truth["x_m"], s.y_m - truth["y_m"]
+                err = math.hypot(dx, dy)
+                c, si = math.cos(truth["heading_rad"]), math.sin(truth["heading_rad"])
+                # what a miss is made of, for its report (`describe`)
+                info = dict(along_m=dx * c + dy * si, across_m=-dx * si + dy * c,
+                            sd_m=max(s.sd_x_m or 0.0, s.sd_y_m or 0.0), source=s.odometry_source,
+                            drive_time_s=truth["drive_time_s"], n=s.n_particles)
         with self.lock:
             self.rows.append((now, s.seq, bool(s.converged), err))
+            if info is not None:
+                self.info[s.seq] = info
             if len(self.rows) > 20000:
                 del self.rows[:10000]
+                first = self.rows[0][1]
+                self.info = {k: v for k, v in self.info.items() if k >= first}
+
+    def describe(self, rows: list[tuple[float, int, bool, float | None]], t0: float) -> str:
+        """The worst converged snapshot among `rows`: when (from `t0`), along and across the
+        truth's heading, the estimate's own spread, the odometry in use and the drive time."""
+        worst = max((r for r in rows if r[2] and r[3] is not None), key=lambda r: r[3], default=None)
+        if worst is None:
+            return ""
+        with self.lock:
+            info = self.info.get(worst[1])
+        if info is None:
+            return f"worst converged error {worst[3]:.3f} m at +{worst[0] - t0:.1f} s"
+        return (f"worst converged error {worst[3]:.3f} m at +{worst[0] - t0:.1f} s (along {info['along_m']:+.2f} m, "
+                f"across {info['across_m']:+.2f} m, estimate sd {info['sd_m']:.2f} m, {info['source']} odometry, "
+                f"{info['n']} particles, drive time {info['drive_time_s']:.1f} s)")
 
     def since(self, t0: float) -> list[tuple[float, int, bool, float | None]]:
         with self.lock:

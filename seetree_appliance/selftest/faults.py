@@ -276,6 +276,30 @@ def _imu_answers_verdict(ctx: FaultContext) -> str | None:
     return "; ".join(problems) or None
 
 
+def _imu_unplug(ctx: FaultContext) -> None:
+    _mark(ctx)
+    ctx.rig.imu.unplug()
+
+
+def _imu_replug_verdict(ctx: FaultContext) -> str | None:
+    """The unplugged IMU was bridged by the wheels, and wheel_imu was in use again soon after the
+    cable went back in."""
+    owner = ctx.app.owner
+    bridged = _first_switch(ctx, away_from="wheel_imu")
+    t_end = ctx.state["t_end"]
+    used = wait_for(lambda: owner._step_source == "wheel_imu"
+                    and any(t >= t_end and src == "wheel_imu" for t, src, _ in list(owner.increment_sources)),
+                    IMU_PICKUP_LIMIT_S, ctx.stop)
+    back = next((t - t_end for t, src, _ in list(owner.increment_sources) if t >= t_end and src == "wheel_imu"), None)
+    _note(ctx, ("bridged " + (f"{bridged:.2f} s after the unplug" if bridged is not None else "never"))
+          + ", wheel_imu again " + (f"{back:.2f} s after the replug" if back is not None else "never"))
+    if bridged is None:
+        return "the unplugged IMU was not bridged by another source"
+    if not used or back is None:
+        return f"wheel_imu not in use again within {IMU_PICKUP_LIMIT_S:g} s of the replug"
+    return None
+
+
 def _imu_stale(ctx: FaultContext) -> None:
     _mark(ctx, frozen0=ctx.app.owner.imu.frozen_count)
     ctx.rig.imu.freeze_rotation()
@@ -317,7 +341,7 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     _lens("dark", 3.0),
     _lens("blank", 3.0),
     LiveScenario("imu_unplug", "the IMU's cable out for 3 s", 3.0,
-                 lambda c: c.rig.imu.unplug(), lambda c: c.rig.imu.replug(), category="imu"),
+                 _imu_unplug, lambda c: c.rig.imu.replug(), _imu_replug_verdict, category="imu"),
     LiveScenario("imu_reset", "the BNO085 resets itself mid-run", 0.0, lambda c: c.rig.imu.reset(), category="imu"),
     LiveScenario("imu_stale_rotation", "the IMU keeps reporting but its rotation stops changing for 3 s", 3.0,
                  _imu_stale, lambda c: c.rig.imu.unfreeze_rotation(), _imu_stale_verdict, category="imu"),
@@ -429,6 +453,8 @@ def _run_live(ctx: FaultContext, sc: LiveScenario) -> ScenarioResult:
             lost = drops1 > drops0 or errors1 > errors0
         left = any(conv and e is not None and e > SUCCESS_RADIUS_M for _, _, conv, e in rows)
         kept = recovery is not None and not left
+        if not kept:  # what the miss was made of, for whoever reads the result
+            _note(ctx, watch.describe(rows, t_fault) + f" (fault {t_end - t_fault:.1f} s long)")
         res = ScenarioResult(sc.name, not problems, kept, lost, recovery if recovery is not None else math.inf,
                              "; ".join(problems + ([ctx.state["note"]] if ctx.state.get("note") else [])), worst)
         ctx.emit(f"  survived {res.survived}, localization kept {res.localization_kept}, data lost {res.data_lost}, "

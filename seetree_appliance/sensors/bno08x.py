@@ -66,6 +66,7 @@ from typing import Any
 
 from seetree_appliance.errors import DeviceError
 from seetree_appliance.sensors.samples import Orientation
+from seetree_appliance.sensors.thread import port_present
 
 logger = logging.getLogger("seetree.sensors.bno08x")
 
@@ -468,6 +469,11 @@ class Bno08xSource:
         return wrap_angle(yaw_rad - self.magnetic_declination_rad + self.yaw_offset_rad)
 
     # -- open / close -------------------------------------------------------------------------------
+    def present(self) -> bool | None:
+        """Whether the UART's device node is there (for the sensor thread's hotplug check); None
+        on I2C, whose bus stays whether or not the sensor answers."""
+        return port_present(self.port) if self.interface == "uart" else None
+
     def open(self, clock: Callable[[], float]) -> None:
         self.close()
         self._clock = clock

@@ -52,6 +52,7 @@ import pynmea2
 
 from seetree_appliance.errors import DeviceError
 from seetree_appliance.sensors.samples import GnssFix
+from seetree_appliance.sensors.thread import port_present
 
 logger = logging.getLogger("seetree.sensors")
 
@@ -271,6 +272,10 @@ class GnssNmeaSource:
         self._lines = 0
 
     # -- SensorSource -------------------------------------------------------------------------
+    def present(self) -> bool | None:
+        """Whether the port's device node is there (the sensor thread's hotplug check)."""
+        return port_present(self.port)
+
     def open(self, clock: Callable[[], float]) -> None:
         import serial  # pyserial
 

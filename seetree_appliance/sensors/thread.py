@@ -23,6 +23,10 @@ The contract a driver (`SensorSource`) fulfils:
 - optional `stats()`: extra driver counters (e.g. bad checksums) merged into the thread's.
 - optional `abort()`: make an `open` in progress give up now (called by `stop()` from another
   thread), so that a stop never waits out an open timeout.
+- optional `present()`: whether the device's node is there now (a serial port's path), cheap
+  enough to poll. A device that was absent when an open failed and comes back (the cable goes
+  back in, udev makes the node again) is opened at once instead of after the rest of the
+  backoff, which has grown to seconds by then. Without it the backoff runs its course.
 
 The queue drops the oldest sample when full and counts the drops: a slow consumer sees the
 freshest data, never a stale backlog.
@@ -32,6 +36,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -42,7 +47,17 @@ from seetree_appliance.errors import DeviceError
 logger = logging.getLogger("seetree.sensors")
 
 STOP_POLL_S = 0.1  # the longest a read may block, so that stop() returns within ~1 s
+HOTPLUG_POLL_S = 0.1  # how often a backoff looks whether an absent device has come back
 MAX_GAPS_KEPT = 32
+
+
+def port_present(port: str) -> bool | None:
+    """Whether a serial port's device node exists (a `present()` for drivers on a path such as
+    /dev/ttyACM0 or a /dev/serial/by-id link); None for what is not a path: a pyserial URL
+    (socket://, rfc2217://) or a bare name, whose presence cannot be seen."""
+    if not port or "://" in port or not os.path.isabs(port):
+        return None
+    return os.path.exists(port)
 
 
 class SensorSource(Protocol):
@@ -113,6 +128,7 @@ class SensorThread:
         self._samples = 0
         self._errors = 0
         self._opens = 0
+        self._hotplugs = 0  # backoffs cut short because the device came back
         self._last_error = ""
         self._last_sample_s: float | None = None
         self._recent: collections.deque = collections.deque()
@@ -164,12 +180,13 @@ class SensorThread:
             while not self._stop.is_set():
                 if not is_open:
                     self._set_state("opening")
+                    absent = self._present() is False  # (checked first: it may come back during the open)
                     try:
                         self.source.open(self._clock)
                     except DeviceError as exc:
                         self._error(str(exc))
                         self._set_state("reconnecting")
-                        self._stop.wait(backoff)
+                        self._wait_backoff(backoff, absent)
                         backoff = min(backoff * 2.0, self._backoff_max_s)
                         continue
                     is_open = True
@@ -195,6 +212,34 @@ class SensorThread:
             if is_open:
                 self._close_quietly()
             self._set_state("stopped")
+
+    def _present(self) -> bool | None:
+        present = getattr(self.source, "present", None)
+        if present is None:
+            return None
+        try:
+            answer = present()
+            return None if answer is None else bool(answer)
+        except Exception as exc:  # a presence probe must never end the thread; without it, plain backoff
+            logger.debug("%s: presence check failed: %s", self.name, exc)
+            return None
+
+    def _wait_backoff(self, backoff_s: float, was_absent: bool) -> None:
+        """Wait out the backoff, or less: until stop(), or until a device that was absent when the
+        open began is there (again). One that was there and failed waits it out: no hammering."""
+        if not was_absent and self._present() is not False:
+            self._stop.wait(backoff_s)
+            return
+        deadline = time.monotonic() + backoff_s
+        while not self._stop.is_set():
+            if self._present():
+                with self._lock:
+                    self._hotplugs += 1
+                logger.info("%s: the device is back; opening it now", self.name)
+                return
+            left = deadline - time.monotonic()
+            if left <= 0 or self._stop.wait(min(HOTPLUG_POLL_S, left)):
+                return
 
     def _deliver(self, sample: Any) -> None:
         now = self._clock()
@@ -251,6 +296,7 @@ class SensorThread:
                 "errors": self._errors,
                 "drops": self.queue.drops,
                 "opens": self._opens,
+                "hotplugs": self._hotplugs,
                 "last_sample_age_s": None if self._last_sample_s is None else round(now - self._last_sample_s, 3),
                 "last_error": self._last_error,
                 "gaps_s": [round(b - a, 3) for a, b in self._gaps],
