@@ -53,8 +53,20 @@ def test_the_faults_were_noticed_the_way_they_should_be(results):
     for name, problem in (("gnss_frozen", "frozen"), ("gnss_jump", "jump")):
         assert f"judged {problem}; GNSS odometry dropped" in results[name].detail, name
     assert "wheel_imu in use again" in results["imu_no_answer_at_start"].detail
+    unplug = results["imu_unplug"].detail
+    assert "bridged" in unplug and "wheel_imu again" in unplug and "never" not in unplug, unplug
     for name in disk_faults.SCENARIOS:
         assert "checkpoint writes failed" in results[name].detail and "LOST" not in results[name].detail
+
+
+def test_hold_s_lengthens_only_the_shorter_timed_faults(capsys):
+    held = {sc.name: sc for sc in faults.held_at_least([SCENARIOS["imu_unplug"], SCENARIOS["camera_frames_stop"],
+                                                         SCENARIOS["imu_reset"]], 8.0)}
+    assert held["imu_unplug"].hold_s == 8.0 and "(held 8 s)" in held["imu_unplug"].what
+    assert held["camera_frames_stop"].hold_s == 10.0  # already longer
+    assert held["imu_reset"].hold_s == 0.0  # a one-off event
+    assert main(["selftest", "faults", "--hold-s", "-1"]) == 2
+    assert "--hold-s must be within" in capsys.readouterr().out
 
 
 def test_unknown_scenarios_and_the_list(capsys):

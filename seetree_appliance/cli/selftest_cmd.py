@@ -17,6 +17,9 @@ def register(subparsers) -> None:
     f.add_argument("--list", action="store_true", help="list the scenarios and exit")
     f.add_argument("--config", help="an appliance config with simulated devices (default: laptop-soak.toml)")
     f.add_argument("--json", help="write the results here")
+    f.add_argument("--hold-s", type=float, metavar="S",
+                   help="hold each timed fault (a cable out, a frozen receiver, ...) for S seconds where that is "
+                        "longer than its own duration: how long outages are borne")
     f.set_defaults(func=_faults)
     p.set_defaults(func=lambda a: p.print_help() or 2)
 
@@ -28,7 +31,10 @@ def _faults(args) -> int:
         for s in all_scenarios().values():
             print(f"  {s.name:24s} {s.what}")
         return 0
-    results = run_fault_suite(args.scenario, config_path=args.config)
+    if args.hold_s is not None and not 0 < args.hold_s <= 600:
+        print(f"seetree selftest faults: --hold-s must be within 0..600 s (got {args.hold_s:g})")
+        return 2
+    results = run_fault_suite(args.scenario, config_path=args.config, min_hold_s=args.hold_s)
     out = [r.as_dict() for r in results]
     if args.json:
         write_json_file(args.json, out, what="the fault results")

@@ -44,6 +44,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 from seetree_appliance.errors import SeeTreeError
@@ -514,10 +515,20 @@ def _run_live_appliance(ctx: FaultContext, live: list[LiveScenario], base: Path,
         ctx.stop.clear()
 
 
+def held_at_least(scenarios: list[LiveScenario], min_hold_s: float | None) -> list[LiveScenario]:
+    """The scenarios with every timed fault shorter than `min_hold_s` held that long (one-off
+    events, hold 0, stay as they are)."""
+    if min_hold_s is None:
+        return list(scenarios)
+    return [replace(sc, hold_s=min_hold_s, what=f"{sc.what} (held {min_hold_s:g} s)")
+            if 0 < sc.hold_s < min_hold_s else sc for sc in scenarios]
+
+
 def run_fault_suite(names: list[str] | None = None, *, config_path: str | Path | None = None,
-                    emit: Callable[[str], None] = print) -> list[ScenarioResult]:
+                    emit: Callable[[str], None] = print, min_hold_s: float | None = None) -> list[ScenarioResult]:
     """Runs the named scenarios (default: all) and returns their results in the order asked:
-    the live ones in one appliance (those with `before_start` first), then the standalone ones."""
+    the live ones in one appliance (those with `before_start` first), then the standalone ones.
+    `min_hold_s` lengthens every timed fault shorter than it (longer outages, same checks)."""
     registry = all_scenarios()
     names = list(registry) if not names else list(names)
     unknown = [n for n in names if n not in registry]
@@ -528,6 +539,7 @@ def run_fault_suite(names: list[str] | None = None, *, config_path: str | Path |
     ctx = FaultContext(tmp=tmp, emit=emit)
     results: dict[str, ScenarioResult] = {}
     live = [registry[n] for n in names if isinstance(registry[n], LiveScenario)]
+    live = held_at_least(live, min_hold_s)
     live.sort(key=lambda sc: sc.before_start is None)  # stable: otherwise in the order asked
     standalone = [registry[n] for n in names if isinstance(registry[n], StandaloneScenario)]
     try:
