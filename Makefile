@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q --durations=15
+	$(BIN)/python -m pytest -q -rx --durations=15
 
 # The whole appliance (seetree run) on simulated devices: ~3¼ minutes of driving in real time
 # (the end of a row, a headland turn, the next row), outputs on localhost (NMEA :10110,

@@ -34,12 +34,15 @@ def results():
 _FLAKY = {"imu_unplug": "after the IMU unplug one converged estimate was 0.506 m off once (limit 0.5 m)"}
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(reason=_FLAKY[n], strict=False))
-                                  if n in _FLAKY else n for n in LIVE])
+@pytest.mark.parametrize("name", LIVE)
 def test_each_device_and_disk_fault_is_survived_with_nothing_lost_and_localization_kept(results, name):
     r = results[name]
     assert r.survived, r.detail
     assert not r.data_lost, r.detail
+    kept = r.localization_kept and r.recovery_s <= RECOVERY_LIMIT_S and r.worst_error_m <= 0.5
+    if not kept and name in _FLAKY:  # reported with what the miss was made of (`make test` shows xfails: -rxX)
+        pytest.xfail(f"{_FLAKY[name]}; this time: worst {r.worst_error_m:.3f} m, recovery {r.recovery_s:.2f} s; "
+                     f"{r.detail}")
     assert r.localization_kept, (r.worst_error_m, r.recovery_s, r.detail)
     assert r.recovery_s <= RECOVERY_LIMIT_S and r.worst_error_m <= 0.5
 
