@@ -271,3 +271,25 @@ def test_converged_estimate_ignores_the_far_tail(block_map):
     assert math.hypot(est.x_m - cx, est.y_m - cy) < 0.02
     # All particles' mean is 0.38 m off: what the estimate used to report.
     assert math.hypot(np.mean(pf.x) - cx, np.mean(pf.y) - cy) > 0.3
+
+
+def test_the_first_verdict_waits_for_the_hold_and_later_ones_do_not(block_map):
+    """With `hold_m`, a cloud that passes the tests converges only once they have held over
+    that much travel without a break; after the first verdict (until the next initialisation)
+    a cloud that passes again converges at once."""
+    params = FilterParams(min_clearance_m=0.0, convergence=Convergence(hold_m=1.0))
+    pf = ParticleFilter(block_map, params, np.random.default_rng(5))
+    cx, cy = block_map.xy_m.mean(axis=0) + np.array([0.0, 5.0])
+    pf.initialize(StartArea(cx, cy, 0.2, 0.2, 0.0, 1.0, 0.02, False), n_particles=20000)
+    assert not pf.check_convergence()  # passes the tests, held 0 m
+    pf.predict(0.6, 0.0, 1.0, noise_scale=0.0)
+    assert not pf.check_convergence()  # held 0.6 m
+    pf.predict(0.6, 0.0, 1.0, noise_scale=0.0)
+    assert pf.check_convergence()  # held 1.2 m
+    pf.x[: len(pf.x) // 2] += 30.0  # a second hypothesis with half the weight: the tests fail
+    assert not pf.check_convergence()
+    pf.x[: len(pf.x) // 2] -= 30.0
+    assert pf.check_convergence()  # passing again: no second hold
+    pf.initialize(StartArea(cx, cy, 0.2, 0.2, 0.0, 1.0, 0.02, False), n_particles=20000)
+    assert not pf.check_convergence()  # a new start holds again
+    assert FilterParams().convergence.hold_m == 0.0  # off by default

@@ -73,6 +73,7 @@ class ParticleFilter:
         self.logw = np.empty(0)
         self.converged = False
         self.last_kld_bins = 0
+        self._reset_hold()
 
     def _set_state(self, state: np.ndarray) -> None:
         """Particles live in one (5, N) array: x, y, heading, cos(heading), sin(heading)."""
@@ -113,6 +114,12 @@ class ParticleFilter:
         self._set_state(np.stack([px, py, th, np.cos(th), np.sin(th)]).astype(STATE_DTYPE))
         self.logw = np.zeros(n)
         self.converged = False
+        self._reset_hold()
+
+    def _reset_hold(self) -> None:
+        self._passing = False  # the convergence tests pass now (before the hold)
+        self._held_m = 0.0  # travel since they began to pass without a break
+        self._ever_converged = False  # since the last initialisation: later verdicts need no hold
 
     @property
     def n_particles(self) -> int:
@@ -127,6 +134,8 @@ class ParticleFilter:
         sd_d = noise_scale * (nm.distance_sd_frac * abs(distance_m) + nm.distance_sd_m_per_sqrt_s * sq)
         sd_th = noise_scale * (nm.heading_sd_frac * abs(dheading_rad) + nm.heading_sd_rad_per_m * abs(distance_m)
                                + nm.heading_sd_rad_per_sqrt_s * sq)
+        if self._passing:
+            self._held_m += abs(distance_m)
         kernels.motion_update(self.x, self.y, self.th, self.cos_th, self.sin_th, float(distance_m),
                               float(dheading_rad), sd_d, sd_th, self.rng)
 
@@ -191,6 +200,13 @@ class ParticleFilter:
             self.converged = resampling.cells_form_one_cluster(cells, cfg)
             if self.converged and cfg.max_sd_m > 0:
                 self.converged = self.core_spread_m(w, cells) <= cfg.max_sd_m
+        passing = self.converged
+        if passing and not self._passing:
+            self._held_m = 0.0
+        self._passing = passing
+        if passing and not self._ever_converged:
+            self.converged = self._held_m >= self.params.convergence.hold_m
+        self._ever_converged = self._ever_converged or self.converged
         return self.converged
 
     def core_spread_m(self, w: np.ndarray | None = None, cells: np.ndarray | None = None) -> float:

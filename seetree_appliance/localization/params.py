@@ -163,6 +163,10 @@ class Convergence:
     # Sixteen 0.5 m bins can hold two modes one tree (1 m) apart; their mean lies between the
     # trees. 0: no spread test.
     max_sd_m: float = 0.25
+    # The first verdict after a (re)start also needs the tests to have held without a break over
+    # this much travel: a lone cluster that is the truth stays one, an alias the trunks are turning
+    # against usually does not. 0: the first frame that passes converges.
+    hold_m: float = 0.0
 
 
 @dataclass(frozen=True)
