@@ -94,10 +94,11 @@ def _heading_now(ctx: FaultContext) -> float:
     return float(truth["heading_rad"]) if truth is not None else 0.0
 
 
-def _first_switch(ctx: FaultContext, away_from: str | None = None, to: str | None = None) -> float | None:
-    """Seconds from the injection to the first step whose increment came from another source than
-    `away_from` (or from `to`), None if none did."""
-    t0 = ctx.state["t_inject"]
+def _first_switch(ctx: FaultContext, away_from: str | None = None, to: str | None = None,
+                  since: str = "t_inject") -> float | None:
+    """Seconds from the injection (or another mark in ctx.state, `since`) to the first step whose
+    increment came from another source than `away_from` (or from `to`), None if none did."""
+    t0 = ctx.state[since]
     for t, source, _ in list(ctx.app.owner.increment_sources):
         if t >= t0 and ((away_from is not None and source != away_from) or (to is not None and source == to)):
             return t - t0
@@ -287,11 +288,9 @@ def _imu_replug_verdict(ctx: FaultContext) -> str | None:
     cable went back in."""
     owner = ctx.app.owner
     bridged = _first_switch(ctx, away_from="wheel_imu")
-    t_end = ctx.state["t_end"]
     used = wait_for(lambda: owner._step_source == "wheel_imu"
-                    and any(t >= t_end and src == "wheel_imu" for t, src, _ in list(owner.increment_sources)),
-                    IMU_PICKUP_LIMIT_S, ctx.stop)
-    back = next((t - t_end for t, src, _ in list(owner.increment_sources) if t >= t_end and src == "wheel_imu"), None)
+                    and _first_switch(ctx, to="wheel_imu", since="t_end") is not None, IMU_PICKUP_LIMIT_S, ctx.stop)
+    back = _first_switch(ctx, to="wheel_imu", since="t_end")
     _note(ctx, ("bridged " + (f"{bridged:.2f} s after the unplug" if bridged is not None else "never"))
           + ", wheel_imu again " + (f"{back:.2f} s after the replug" if back is not None else "never"))
     if bridged is None:
