@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 import time
 
-# The default --odometry, in its order: each trial's seed holds its source's index in this list.
+# The default --odometry, in the paper's table order; the same as protocol.SEED_ORDER_ODOMETRY
+# (a test checks), kept here so that the CLI starts without importing the filter.
 DEFAULT_ODOMETRY = ("wheel", "wheel_imu", "visual", "gnss")
 
 

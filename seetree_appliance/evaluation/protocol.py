@@ -29,6 +29,10 @@ from seetree_appliance.orchard.model import OrchardMap
 from seetree_appliance.orchard.nearest import GridIndex
 
 SCENARIOS = ("in_row_900", "in_row_100", "turns")
+# A trial's seed holds its scenario's and odometry source's index in these fixed orders (the
+# order of `seetree eval`'s defaults and the paper's tables), not their place in the chosen
+# subset: `--odometry gnss` or `--scenarios turns` reruns exactly the full protocol's trials.
+SEED_ORDER_ODOMETRY = ("wheel", "wheel_imu", "visual", "gnss")
 
 
 @dataclass(frozen=True)
@@ -106,7 +110,8 @@ def build_tasks(orchard_map: OrchardMap, runs: list[RunData], cfg: ProtocolConfi
     tasks: list[Task] = []
     starts = _in_row_starts(runs, cfg, rng) if any(r.kind == "in_row" for r in runs) else []
     turn_runs = [i for i, r in enumerate(runs) if r.kind == "turn"][: cfg.turns]
-    for si, scenario in enumerate(cfg.scenarios):
+    for scenario in cfg.scenarios:
+        si = SCENARIOS.index(scenario)
         if scenario == "turns":
             entries = [(ri, 0) for ri in turn_runs]
         else:
@@ -133,9 +138,10 @@ def build_tasks(orchard_map: OrchardMap, runs: list[RunData], cfg: ProtocolConfi
                 side = cfg.turn_area_side_m
                 area = StartArea(truth[0], truth[1], side, side, heading, heading,
                                  cfg.turn_heading_range_rad, False)
-            for oi, odometry in enumerate(cfg.odometry):
+            for odometry in cfg.odometry:
                 if odometry not in run.increments:
                     continue
+                oi = SEED_ORDER_ODOMETRY.index(odometry)
                 for t in range(cfg.trials):
                     tasks.append(Task(scenario, odometry, ri, k0, start_id, t, area,
                                       (cfg.seed, si, oi, start_id, t)))
