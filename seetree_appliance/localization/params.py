@@ -51,13 +51,17 @@ class MotionNoise:
 
 
 # Defaults per odometry source: wheel yaw is the least trustworthy (skid steer), the IMU's
-# heading change the most.
+# heading change the most (heading_sd_frac). The per-metre and per-sqrt(s) heading terms are
+# plain wheel's in the IMU-heading modes too: not because the IMU drifts that much, but because
+# a cloud that keeps diffusing keeps the true pose represented near an alias's tight cluster
+# (the 900 m2 depletion failures; docs/localization.md).
 DEFAULT_MOTION_NOISE = {
     "wheel": MotionNoise(distance_sd_frac=0.05, heading_sd_frac=0.15, heading_sd_rad_per_m=0.03,
                          heading_sd_rad_per_sqrt_s=0.01),
-    "wheel_imu": MotionNoise(distance_sd_frac=0.05, heading_sd_frac=0.03, heading_sd_rad_per_m=0.01),
+    "wheel_imu": MotionNoise(distance_sd_frac=0.05, heading_sd_frac=0.03, heading_sd_rad_per_m=0.03,
+                             heading_sd_rad_per_sqrt_s=0.01),
     "gnss": MotionNoise(distance_sd_frac=0.08, distance_sd_m_per_sqrt_s=0.02, heading_sd_frac=0.03,
-                        heading_sd_rad_per_m=0.01),
+                        heading_sd_rad_per_m=0.03, heading_sd_rad_per_sqrt_s=0.01),
     "visual": MotionNoise(distance_sd_frac=0.06, distance_sd_m_per_sqrt_s=0.015, heading_sd_frac=0.03,
                           heading_sd_rad_per_m=0.01),
 }
