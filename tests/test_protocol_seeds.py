@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from seetree_appliance.cli.eval_cmd import DEFAULT_ODOMETRY
@@ -47,3 +48,18 @@ def test_a_subset_has_the_full_protocols_seeds_and_areas(drives, odometry, scena
         assert task == full_tasks[key], key
     # and the seeds tell the trials apart
     assert len({t.seed for t in full_tasks.values()}) == len(full_tasks)
+
+
+def test_a_turns_only_evaluation_simulates_the_full_runs_turns():
+    """The sensor noise of each drive is drawn by its place among all drives, so leaving out
+    the traversals (`--scenarios turns`) does not change the turns' odometry or detections."""
+    orchard_map = load_any(str(MAP_PATH))
+    _, full, _ = simulate_drives(orchard_map, None, 3, traversals=2, turns=2)
+    _, turns_only, _ = simulate_drives(orchard_map, None, 3, traversals=2, turns=2, with_traversals=False)
+    full_turns = [r for r in full if r.kind == "turn"]
+    assert [r.kind for r in turns_only] == ["turn", "turn"] and len(full_turns) == 2
+    for a, b in zip(full_turns, turns_only):
+        assert a.name == b.name
+        for source in a.increments:
+            assert np.array_equal(a.increments[source].distance_m, b.increments[source].distance_m), source
+        assert np.array_equal(a.observations(len(a) // 2)[0], b.observations(len(b) // 2)[0])

@@ -49,13 +49,16 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
         orchard_map = orchard_map.with_frame(world_map.frame)  # one set of metres for world and filter
         # The filter's map carries its own (real) errors against the truth: add no simulated ones.
         sim_config = replace(sim_config, world=replace(sim_config.world, mapping_error_sd_m=0.0))
-    n_trav = traversals if any(s != "turns" for s in scenarios) else 0
+    in_row = any(s != "turns" for s in scenarios)
     n_turns = turns if "turns" in scenarios else 0
+    # Turns only: the traversals are not simulated, but each turn keeps its full-protocol noise.
+    drives = dict(with_traversals=in_row)
     if progress_factory is not None:
-        with progress_factory(n_trav + n_turns, "simulating drives") as bar:
-            world, runs, sims = simulate_drives(world_map, sim_config, seed, n_trav, n_turns, progress=bar.update)
+        with progress_factory((traversals if in_row else 0) + n_turns, "simulating drives") as bar:
+            world, runs, sims = simulate_drives(world_map, sim_config, seed, traversals, n_turns,
+                                                progress=bar.update, **drives)
     else:
-        world, runs, sims = simulate_drives(world_map, sim_config, seed, n_trav, n_turns)
+        world, runs, sims = simulate_drives(world_map, sim_config, seed, traversals, n_turns, **drives)
     cfg = protocol.ProtocolConfig(starts=starts, trials=trials, turns=turns, odometry=odometry,
                                   scenarios=scenarios, seed=seed)
     # Starts are laid out on the simulated drives' truth (a trunk in view), not on their detections.

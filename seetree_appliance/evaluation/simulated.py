@@ -37,19 +37,27 @@ def rundata_from_sim(sim: SimRun, name: str) -> RunData:
 
 
 def simulate_drives(orchard_map: OrchardMap, config: SimConfig | None = None, seed: int = 0,
-                    traversals: int = 12, turns: int = 43, progress=None) -> tuple[World, list[RunData], list[SimRun]]:
-    """The world behind the map and its drives: `traversals` full rows, then `turns` turns."""
+                    traversals: int = 12, turns: int = 43, progress=None,
+                    with_traversals: bool = True) -> tuple[World, list[RunData], list[SimRun]]:
+    """The world behind the map and its drives: `traversals` full rows, then `turns` turns.
+
+    `with_traversals=False` leaves the traversals out but keeps each turn's sensor noise the
+    one it has among all `traversals + turns` drives, so a turns-only evaluation sees the same
+    drives as the full one.
+    """
     config = config or SimConfig.default()
     root = np.random.default_rng([seed, 7])
     r_world, r_trav, r_turn, r_runs = root.spawn(4)
     world = World.from_map(orchard_map, config, r_world)
+    # One noise stream per drive, by its place in the full list (traversals first).
+    streams = r_runs.spawn(traversals + turns)
     trajs = []
-    if traversals:
-        trajs += standard_traversals(world, traversals, r_trav)
+    if traversals and with_traversals:
+        trajs += list(zip(standard_traversals(world, traversals, r_trav), streams[:traversals]))
     if turns:
-        trajs += standard_turns(world, turns, r_turn)
+        trajs += list(zip(standard_turns(world, turns, r_turn), streams[traversals:]))
     sims, runs = [], []
-    for i, (traj, r) in enumerate(zip(trajs, r_runs.spawn(len(trajs)))):
+    for i, (traj, r) in enumerate(trajs):
         sim = simulate_run(world, traj, config, r)
         sims.append(sim)
         runs.append(rundata_from_sim(sim, traj.label or f"run {i}"))
