@@ -54,7 +54,8 @@ class MotionNoise:
 # heading change the most (heading_sd_frac). The per-metre and per-sqrt(s) heading terms are
 # plain wheel's in the IMU-heading modes too: not because the IMU drifts that much, but because
 # a cloud that keeps diffusing keeps the true pose represented near an alias's tight cluster
-# (the 900 m2 depletion failures; docs/localization.md).
+# (the 900 m2 depletion failures). It costs trials in blind outer-lane turns, where the wider
+# cloud is dead-reckoned: docs/localization.md has both sides.
 DEFAULT_MOTION_NOISE = {
     "wheel": MotionNoise(distance_sd_frac=0.05, heading_sd_frac=0.15, heading_sd_rad_per_m=0.03,
                          heading_sd_rad_per_sqrt_s=0.01),
