@@ -8,8 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from seetree_appliance.cli.eval_cmd import DEFAULT_ODOMETRY
-from seetree_appliance.evaluation import protocol
+from seetree_appliance.evaluation import ODOMETRY_ORDER, protocol
 from seetree_appliance.evaluation.simulated import simulate_drives
 from seetree_appliance.orchard.importers import load_any
 
@@ -27,10 +26,6 @@ def _by_key(tasks):
     return {(t.scenario, t.odometry, t.start_id, t.trial): t for t in tasks}
 
 
-def test_the_cli_default_order_is_the_seed_order():
-    assert DEFAULT_ODOMETRY == protocol.SEED_ORDER_ODOMETRY
-
-
 @pytest.mark.parametrize("odometry, scenarios", [
     (("gnss",), ("turns",)),
     (("visual", "wheel"), ("in_row_100", "in_row_900")),
@@ -38,7 +33,7 @@ def test_the_cli_default_order_is_the_seed_order():
 ])
 def test_a_subset_has_the_full_protocols_seeds_and_areas(drives, odometry, scenarios):
     orchard_map, runs = drives
-    full = protocol.ProtocolConfig(starts=3, trials=2, turns=2, odometry=protocol.SEED_ORDER_ODOMETRY, seed=5)
+    full = protocol.ProtocolConfig(starts=3, trials=2, turns=2, odometry=ODOMETRY_ORDER, seed=5)
     part = protocol.ProtocolConfig(starts=3, trials=2, turns=2, odometry=odometry, scenarios=scenarios, seed=5)
     full_tasks = _by_key(protocol.build_tasks(orchard_map, runs, full))
     part_tasks = _by_key(protocol.build_tasks(orchard_map, runs, part))

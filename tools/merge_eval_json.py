@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     order = {m: i for i, m in enumerate(DEFAULT_ODOMETRY)}
     rows = sorted(cells.values(), key=lambda r: order.get(r["odometry"], len(order)))
     print(report.markdown_tables(rows))
-    for (odometry, scenario), path in sorted(source.items(), key=lambda kv: (kv[0][1], order.get(kv[0][0], 9))):
+    for (odometry, scenario), path in sorted(source.items(), key=lambda kv: (kv[0][1], order.get(kv[0][0], len(order)))):
         print(f"<!-- {scenario} {odometry}: {path} -->")
     if args.json:
         report.write_json(rows, args.json)

@@ -5,9 +5,7 @@ from __future__ import annotations
 import os
 import time
 
-# The default --odometry, in the paper's table order; the same as protocol.SEED_ORDER_ODOMETRY
-# (a test checks), kept here so that the CLI starts without importing the filter.
-DEFAULT_ODOMETRY = ("wheel", "wheel_imu", "visual", "gnss")
+from seetree_appliance.evaluation import ODOMETRY_ORDER as DEFAULT_ODOMETRY
 
 
 def register(subparsers) -> None:

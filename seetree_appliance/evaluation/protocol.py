@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from seetree_appliance.evaluation import ODOMETRY_ORDER
 from seetree_appliance.evaluation.rundata import RunData
 from seetree_appliance.evaluation.trials import TrialResult, run_trial, summarize
 from seetree_appliance.localization.filter import ParticleFilter
@@ -29,10 +30,9 @@ from seetree_appliance.orchard.model import OrchardMap
 from seetree_appliance.orchard.nearest import GridIndex
 
 SCENARIOS = ("in_row_900", "in_row_100", "turns")
-# A trial's seed holds its scenario's and odometry source's index in these fixed orders (the
-# order of `seetree eval`'s defaults and the paper's tables), not their place in the chosen
-# subset: `--odometry gnss` or `--scenarios turns` reruns exactly the full protocol's trials.
-SEED_ORDER_ODOMETRY = ("wheel", "wheel_imu", "visual", "gnss")
+# A trial's seed holds its scenario's index in SCENARIOS and its source's in ODOMETRY_ORDER,
+# not their place in the chosen subset: `--odometry gnss` or `--scenarios turns` reruns exactly
+# the full protocol's trials.
 
 
 @dataclass(frozen=True)
@@ -141,7 +141,7 @@ def build_tasks(orchard_map: OrchardMap, runs: list[RunData], cfg: ProtocolConfi
             for odometry in cfg.odometry:
                 if odometry not in run.increments:
                     continue
-                oi = SEED_ORDER_ODOMETRY.index(odometry)
+                oi = ODOMETRY_ORDER.index(odometry)
                 for t in range(cfg.trials):
                     tasks.append(Task(scenario, odometry, ri, k0, start_id, t, area,
                                       (cfg.seed, si, oi, start_id, t)))

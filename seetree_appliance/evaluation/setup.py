@@ -52,13 +52,13 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
     in_row = any(s != "turns" for s in scenarios)
     n_turns = turns if "turns" in scenarios else 0
     # Turns only: the traversals are not simulated, but each turn keeps its full-protocol noise.
-    drives = dict(with_traversals=in_row)
     if progress_factory is not None:
         with progress_factory((traversals if in_row else 0) + n_turns, "simulating drives") as bar:
             world, runs, sims = simulate_drives(world_map, sim_config, seed, traversals, n_turns,
-                                                progress=bar.update, **drives)
+                                                progress=bar.update, with_traversals=in_row)
     else:
-        world, runs, sims = simulate_drives(world_map, sim_config, seed, traversals, n_turns, **drives)
+        world, runs, sims = simulate_drives(world_map, sim_config, seed, traversals, n_turns,
+                                            with_traversals=in_row)
     cfg = protocol.ProtocolConfig(starts=starts, trials=trials, turns=turns, odometry=odometry,
                                   scenarios=scenarios, seed=seed)
     # Starts are laid out on the simulated drives' truth (a trunk in view), not on their detections.
