@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from seetree_appliance.localization.filter import ParticleFilter
-from seetree_appliance.localization.params import FilterParams, MotionNoise, StartArea
+from seetree_appliance.localization.params import (
+    DEFAULT_MOTION_NOISE,
+    FilterParams,
+    MotionNoise,
+    StartArea,
+)
 from seetree_appliance.odometry import increments as odo
 
 ZERO_NOISE = MotionNoise(0.0, 0.0, 0.0, 0.0, 0.0)
@@ -76,6 +81,41 @@ def test_motion_noise_spread_matches_its_model(block_map):
     # cos/sin carried with each particle stay consistent with its heading.
     assert np.allclose(pf.cos_th, np.cos(pf.th), atol=1e-6)
     assert np.allclose(pf.sin_th, np.sin(pf.th), atol=1e-6)
+
+
+def test_headings_diffuse_at_the_tracking_rate_once_converged(block_map):
+    noise = MotionNoise(distance_sd_frac=0.0, distance_sd_m_per_sqrt_s=0.0, heading_sd_frac=0.0,
+                        heading_sd_rad_per_m=0.08, heading_sd_rad_per_sqrt_s=0.02,
+                        tracking_heading_sd_rad_per_m=0.03, tracking_heading_sd_rad_per_sqrt_s=0.01)
+    pf = ParticleFilter(block_map, FilterParams(min_clearance_m=0.0), np.random.default_rng(4))
+    area = StartArea(300.0, 300.0, 1e-9, 1e-9, 0.0, 0.0, 0.0, both_directions=False)
+    none = (np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool))
+    spreads, tracking = [], []
+    for converge_first in (False, True, False):
+        pf.initialize(area, n_particles=20000)  # a new search each time
+        if converge_first:
+            assert pf.update(*none)  # one point: converged at once
+        tracking.append(pf.tracking)
+        pf.predict(1.0, 0.0, 1.0, noise=noise)
+        spreads.append(float(np.std(pf.th)))
+    assert tracking == [False, True, False]  # initialize() starts a new search
+    # searching: 0.08 per metre + 0.02 per sqrt(s); tracking: 0.03 + 0.01
+    assert spreads[0] == pytest.approx(0.10, rel=0.05) and spreads[2] == pytest.approx(0.10, rel=0.05)
+    assert spreads[1] == pytest.approx(0.04, rel=0.05)
+    # Unset tracking terms keep the searching ones.
+    pf.initialize(area, n_particles=20000)
+    assert pf.update(*none)
+    pf.predict(1.0, 0.0, 1.0, noise=MotionNoise(distance_sd_frac=0.0, distance_sd_m_per_sqrt_s=0.0,
+                                                heading_sd_frac=0.0, heading_sd_rad_per_m=0.08,
+                                                heading_sd_rad_per_sqrt_s=0.02))
+    assert float(np.std(pf.th)) == pytest.approx(0.10, rel=0.05)
+
+
+def test_the_imu_heading_modes_track_with_less_heading_diffusion_than_they_search():
+    for source in ("wheel_imu", "gnss"):
+        m = DEFAULT_MOTION_NOISE[source]
+        assert m.tracking_heading_sd_rad_per_m < m.heading_sd_rad_per_m
+        assert m.tracking_heading_sd_rad_per_sqrt_s < m.heading_sd_rad_per_sqrt_s
 
 
 def test_visual_odometry_failure_is_bridged_not_dropped():

@@ -52,3 +52,32 @@ def test_cloud_spreads_in_the_headland_and_contracts_in_the_next_row(turn_run, o
     assert peak > 1.3 * before, (before, peak)
     assert after < 0.8 * peak, (peak, after)
     assert res.success and res.error_m < 0.5
+
+
+def test_an_in_row_trial_ends_before_the_tracking_noise_applies():
+    """In-row trials stop at their first convergence, where the tracking terms begin: so the
+    protocol's in-row results cannot depend on them (docs/localization.md relies on it)."""
+    from dataclasses import replace
+
+    from seetree_appliance.sim.trajectory import row_traversal
+
+    m = load_map("maps/demo_orchard.geojson")
+    rng = np.random.default_rng(5)
+    world = World.from_map(m, rng=rng)
+    traj = row_traversal(world, 7, 1, rng)
+    run = rundata_from_sim(simulate_run(world, traj, rng=rng), traj.label)
+    k0 = 40
+    x0, y0 = run.truth_xy_m[k0]
+    h0 = float(run.truth_heading_rad[k0])
+    area = StartArea(x0 + 1.5, y0 - 1.0, 10.0, 10.0, h0, h0, math.radians(10), True)
+    base = FilterParams.for_odometry("wheel_imu")
+    results, tracking = [], []
+    for per_m in (None, 0.5):  # 0.5 rad/m would wreck any trial that used it
+        params = replace(base, motion=replace(base.motion, tracking_heading_sd_rad_per_m=per_m,
+                                              tracking_heading_sd_rad_per_sqrt_s=per_m))
+        pf = ParticleFilter(m, params, np.random.default_rng(8))
+        results.append(run_trial(pf, run, "wheel_imu", area, k0, "in_row_100"))
+        tracking.append(pf.tracking)
+    assert results[0].converged and results[0].success, results[0]
+    assert tracking == [True, True]
+    assert results[0] == results[1]

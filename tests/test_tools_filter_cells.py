@@ -25,6 +25,14 @@ def test_a_variant_overrides_fields_of_several_groups_with_their_types():
     assert p.convergence.max_bins == FilterParams().convergence.max_bins
 
 
+def test_an_optional_field_takes_a_number_or_none():
+    p = params_with("visual", "motion.tracking_heading_sd_rad_per_m=0.004")
+    assert p.motion.tracking_heading_sd_rad_per_m == 0.004
+    q = params_with("gnss", "motion.tracking_heading_sd_rad_per_m=none")
+    assert q.motion.tracking_heading_sd_rad_per_m is None
+    assert q.motion.heading_sd_rad_per_m == FilterParams.for_odometry("gnss").motion.heading_sd_rad_per_m
+
+
 def test_an_unknown_parameter_is_refused_by_name():
     with pytest.raises(SystemExit, match="resampling.min_particle"):
         params_with("wheel", "resampling.min_particle=5")

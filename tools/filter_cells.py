@@ -40,8 +40,13 @@ def params_with(odometry: str, spec: str) -> FilterParams:
             current = getattr(getattr(params, group), field_name)
         except AttributeError:
             raise SystemExit(f"filter_cells: {name!r} is not a filter parameter (group.field)")
-        groups.setdefault(group, {})[field_name] = (value.strip() in ("1", "true") if isinstance(current, bool)
-                                                    else type(current)(float(value)))
+        if isinstance(current, bool):
+            parsed = value.strip() in ("1", "true")
+        elif current is None or value.strip() == "none":  # optional fields (None: unset)
+            parsed = None if value.strip() == "none" else float(value)
+        else:
+            parsed = type(current)(float(value))
+        groups.setdefault(group, {})[field_name] = parsed
     return replace(params, **{g: replace(getattr(params, g), **kv) for g, kv in groups.items()})
 
 

@@ -122,6 +122,11 @@ class ParticleFilter:
         self._ever_converged = False  # since the last initialisation: later verdicts need no hold
 
     @property
+    def tracking(self) -> bool:
+        """Converged at least once since the last initialisation (MotionNoise's tracking terms)."""
+        return self._ever_converged
+
+    @property
     def n_particles(self) -> int:
         return len(self.x)
 
@@ -132,8 +137,14 @@ class ParticleFilter:
         nm = noise or self.params.motion
         sq = math.sqrt(max(dt_s, 0.0))
         sd_d = noise_scale * (nm.distance_sd_frac * abs(distance_m) + nm.distance_sd_m_per_sqrt_s * sq)
-        sd_th = noise_scale * (nm.heading_sd_frac * abs(dheading_rad) + nm.heading_sd_rad_per_m * abs(distance_m)
-                               + nm.heading_sd_rad_per_sqrt_s * sq)
+        per_m, per_sqrt_s = nm.heading_sd_rad_per_m, nm.heading_sd_rad_per_sqrt_s
+        if self._ever_converged:  # tracking, not searching (MotionNoise)
+            if nm.tracking_heading_sd_rad_per_m is not None:
+                per_m = nm.tracking_heading_sd_rad_per_m
+            if nm.tracking_heading_sd_rad_per_sqrt_s is not None:
+                per_sqrt_s = nm.tracking_heading_sd_rad_per_sqrt_s
+        sd_th = noise_scale * (nm.heading_sd_frac * abs(dheading_rad) + per_m * abs(distance_m)
+                               + per_sqrt_s * sq)
         if self._passing:
             self._held_m += abs(distance_m)
         kernels.motion_update(self.x, self.y, self.th, self.cos_th, self.sin_th, float(distance_m),

@@ -41,6 +41,10 @@ class MotionNoise:
 
     sd_d = distance_sd_frac*|d| + distance_sd_m_per_sqrt_s*sqrt(dt)
     sd_theta = heading_sd_frac*|dtheta| + heading_sd_rad_per_m*|d| + heading_sd_rad_per_sqrt_s*sqrt(dt)
+
+    Once the filter has converged (since its last initialisation) it tracks rather than
+    searches, and the two heading terms become `tracking_heading_sd_rad_per_m` and
+    `tracking_heading_sd_rad_per_sqrt_s` where those are set (None: the same as searching).
     """
 
     distance_sd_frac: float = 0.05
@@ -48,21 +52,26 @@ class MotionNoise:
     heading_sd_frac: float = 0.05
     heading_sd_rad_per_m: float = 0.02
     heading_sd_rad_per_sqrt_s: float = 0.005
+    tracking_heading_sd_rad_per_m: float | None = None
+    tracking_heading_sd_rad_per_sqrt_s: float | None = None
 
 
 # Defaults per odometry source: wheel yaw is the least trustworthy (skid steer), the IMU's
-# heading change the most (heading_sd_frac). The per-metre and per-sqrt(s) heading terms are
-# plain wheel's in the IMU-heading modes too: not because the IMU drifts that much, but because
-# a cloud that keeps diffusing keeps the true pose represented near an alias's tight cluster
-# (the 900 m2 depletion failures). It costs trials in blind outer-lane turns, where the wider
-# cloud is dead-reckoned: docs/localization.md has both sides.
+# heading change the most (heading_sd_frac). While searching, the per-metre and per-sqrt(s)
+# heading terms are plain wheel's in the IMU-heading modes too: not because the IMU drifts that
+# much, but because a cloud that keeps diffusing keeps the true pose represented near an alias's
+# tight cluster (the 900 m2 depletion failures). Once converged they drop to what the IMU's
+# heading change needs: a tracked cloud whose headings wander crabs sideways through a blind
+# headland turn and off the trunks of the lead-out (docs/localization.md has the trials).
 DEFAULT_MOTION_NOISE = {
     "wheel": MotionNoise(distance_sd_frac=0.05, heading_sd_frac=0.15, heading_sd_rad_per_m=0.03,
                          heading_sd_rad_per_sqrt_s=0.01),
     "wheel_imu": MotionNoise(distance_sd_frac=0.05, heading_sd_frac=0.03, heading_sd_rad_per_m=0.03,
-                             heading_sd_rad_per_sqrt_s=0.01),
+                             heading_sd_rad_per_sqrt_s=0.01, tracking_heading_sd_rad_per_m=0.01,
+                             tracking_heading_sd_rad_per_sqrt_s=0.005),
     "gnss": MotionNoise(distance_sd_frac=0.08, distance_sd_m_per_sqrt_s=0.02, heading_sd_frac=0.03,
-                        heading_sd_rad_per_m=0.03, heading_sd_rad_per_sqrt_s=0.01),
+                        heading_sd_rad_per_m=0.03, heading_sd_rad_per_sqrt_s=0.01,
+                        tracking_heading_sd_rad_per_m=0.01, tracking_heading_sd_rad_per_sqrt_s=0.005),
     "visual": MotionNoise(distance_sd_frac=0.06, distance_sd_m_per_sqrt_s=0.015, heading_sd_frac=0.03,
                           heading_sd_rad_per_m=0.01),
 }
