@@ -31,6 +31,8 @@ def test_an_optional_field_takes_a_number_or_none():
     q = params_with("gnss", "motion.tracking_heading_sd_rad_per_m=none")
     assert q.motion.tracking_heading_sd_rad_per_m is None
     assert q.motion.heading_sd_rad_per_m == FilterParams.for_odometry("gnss").motion.heading_sd_rad_per_m
+    with pytest.raises(SystemExit, match="motion.heading_sd_rad_per_m cannot be none"):
+        params_with("gnss", "motion.heading_sd_rad_per_m=none")
 
 
 def test_an_unknown_parameter_is_refused_by_name():

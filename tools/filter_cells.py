@@ -18,7 +18,7 @@ import argparse
 import collections
 import sys
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 
@@ -40,10 +40,15 @@ def params_with(odometry: str, spec: str) -> FilterParams:
             current = getattr(getattr(params, group), field_name)
         except AttributeError:
             raise SystemExit(f"filter_cells: {name!r} is not a filter parameter (group.field)")
+        optional = "None" in str({f.name: f.type for f in fields(getattr(params, group))}[field_name])
         if isinstance(current, bool):
             parsed = value.strip() in ("1", "true")
-        elif current is None or value.strip() == "none":  # optional fields (None: unset)
-            parsed = None if value.strip() == "none" else float(value)
+        elif value.strip() == "none":
+            if not optional:
+                raise SystemExit(f"filter_cells: {name} cannot be none (only optional fields can)")
+            parsed = None
+        elif current is None:  # an optional field, unset
+            parsed = float(value)
         else:
             parsed = type(current)(float(value))
         groups.setdefault(group, {})[field_name] = parsed
