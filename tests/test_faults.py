@@ -29,8 +29,9 @@ def results():
 
 
 # Known miss, not hidden (docs/reliability.md): a fresh-clone CI at 8e967c3 (2026-12-14 00:03 UTC,
-# quiet 2-core VM) had one converged estimate 0.506 m off (limit 0.5 m) after imu_unplug; four
-# earlier runs that day kept it within 0.15-0.2 m. Issue #8 stays open on it.
+# quiet 2-core VM) had one converged estimate 0.506 m off (limit 0.5 m) after imu_unplug, and 1 of
+# 40 repeated runs at 05f26cd was 0.507 m off, across the row, while the wheels bridged the IMU
+# (tools/fault_repeats.py). Issue #8 stays open on it.
 _FLAKY = {"imu_unplug": "after the IMU unplug one converged estimate was 0.506 m off once (limit 0.5 m)"}
 
 

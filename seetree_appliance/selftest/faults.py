@@ -433,6 +433,7 @@ def _run_live(ctx: FaultContext, sc: LiveScenario) -> ScenarioResult:
         ctx.state["t_end"] = t_end
         recovery = watch.wait_good(RECOVERY_LIMIT_S, stop)
         rows = watch.since(t_fault)
+        ctx.state["rows"] = rows  # the snapshots judged (tools/fault_repeats.py describes their worst)
         errors = [e for _, _, conv, e in rows if conv and e is not None]
         worst = max(errors) if errors else 0.0
         ok, why = alive(app)
