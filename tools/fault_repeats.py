@@ -8,6 +8,7 @@ fault's start to its recovery: how long after the fault began, along and across 
 heading, the estimate's spread, the odometry and the particle count. At the end: how many runs
 kept the estimate within 0.5 m and the largest worst error. A rare miss (one run in tens) needs
 this many runs to be seen at all, and its timing says which part of the fault caused it.
+With SEETREE_KEEP_FAULT_DIR=1 each run's recording and logs are kept, and the line says where.
 """
 
 from __future__ import annotations
@@ -47,13 +48,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for i in range(args.runs):
             t_start = time.monotonic()
-            (res,) = faults.run_fault_suite([args.scenario], config_path=args.config, emit=lambda line: None)
+            kept_dir: list[str] = []  # SEETREE_KEEP_FAULT_DIR=1 keeps each run's recording and logs
+            (res,) = faults.run_fault_suite([args.scenario], config_path=args.config,
+                                            emit=lambda line: kept_dir.append(line[5:]) if line.startswith("kept ") else None)
             ok = res.survived and res.localization_kept and not res.data_lost and res.worst_error_m <= SUCCESS_RADIUS_M
             kept += ok
             worst_m.append(res.worst_error_m)
             print(f"run {i + 1:3d}: {'kept' if ok else 'MISSED'}, recovery {res.as_dict()['recovery_s']} s, "
                   f"{worst_of_run[-1] or 'no converged snapshot'}; {res.detail} "
-                  f"({time.monotonic() - t_start:.0f} s)", flush=True)
+                  f"({time.monotonic() - t_start:.0f} s{'; kept ' + kept_dir[0] if kept_dir else ''})", flush=True)
     finally:
         faults._run_live = run_live
     print(f"{args.scenario}: {kept} of {args.runs} runs kept within {SUCCESS_RADIUS_M} m with nothing lost; "
