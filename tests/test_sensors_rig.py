@@ -75,6 +75,41 @@ def test_camera_at_14_fps_with_the_renderers_frames(rig_drive):
         assert (rgb_crc, depth_crc) == (sent[number].rgb_crc, sent[number].depth_crc), number
 
 
+def test_the_rigs_clock_zero_is_when_the_first_frame_was_due(rig_drive):
+    """drive time = start_s + (monotonic - started_s): each frame arrives just after its own
+    drive time, the camera's warm-up render not counted."""
+    rig = rig_drive["rig"]
+    assert rig.started_s == rig.camera.clock_zero_s
+    period_s = rig.camera.period_s
+    late_s = [receipt - (rig.started_s + (number - 1) * period_s) for number, receipt, _, _ in rig_drive["crcs"]]
+    assert min(late_s) >= 0.0
+    assert float(np.median(late_s)) < 0.1, float(np.median(late_s))
+
+
+class _FakeDevice:
+    def __init__(self, name: str, started: list, warm_up_s: float = 0.0) -> None:
+        self.name, self.started, self.warm_up_s = name, started, warm_up_s
+        self.clock_zero_s = None
+
+    def start(self):
+        self.started.append(self.name)
+        self.clock_zero_s = time.monotonic() + self.warm_up_s  # as if its warm-up took that long
+        return self
+
+
+def test_the_camera_starts_first_and_its_clock_zero_is_the_rigs():
+    started: list = []
+    rig = SimulatedRig(world=None, run=None, camera=_FakeDevice("camera", started, warm_up_s=5.0),
+                       gnss=_FakeDevice("gnss", started), devices=("gnss", "camera"))
+    rig.start()
+    assert started == ["camera", "gnss"]
+    assert rig.started_s == rig.camera.clock_zero_s
+    started.clear()
+    t_before = time.monotonic()
+    no_camera = SimulatedRig(world=None, run=None, gnss=_FakeDevice("gnss", started), devices=("gnss",)).start()
+    assert t_before <= no_camera.started_s <= time.monotonic()
+
+
 def test_gnss_at_5_hz_with_the_simulated_positions(rig_drive):
     fixes = rig_drive["got"]["gnss"]
     sent = {round(s.epoch.device_time_s, 3): s.epoch for s in rig_drive["rig"].gnss.sent}

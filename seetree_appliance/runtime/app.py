@@ -288,9 +288,12 @@ class Appliance:
             logger.info("%s on %s:%d", name, *server.address)
         if self.display is not None:
             self.display.announce(self.emit)
-        self._t0 = self._clock()  # the simulated drive's time zero: its devices start now
+        self._t0 = self._clock()
         if self.rig is not None:
             self.rig.start()
+            # The simulated drive's time zero is the devices' (after the camera's warm-up render,
+            # which takes seconds on a cold numba cache), in this app's clock.
+            self._t0 = self._clock() - (time.monotonic() - self.rig.started_s)
         for t in self.threads.values():
             t.start()
         self.perception.start()

@@ -216,6 +216,11 @@ class SimulatedD435:
         self._plug()
         return self
 
+    @property
+    def clock_zero_s(self) -> float | None:
+        """The clock reading at which frame 1 (drive time start_s) was due; None before start()."""
+        return self._t0
+
     def unplug(self) -> None:
         """Pull the cable: stop the feed and forget the device (the driver sees frames stop)."""
         self._halt()

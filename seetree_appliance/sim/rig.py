@@ -22,6 +22,7 @@ be checked against the simulation.
 from __future__ import annotations
 
 import socket
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +52,7 @@ class SimulatedRig:
     wheel_port: int = 0
     devices: tuple[str, ...] = DEVICES
     start_s: float = 0.0  # the drive time the devices started at
+    started_s: float | None = None  # time.monotonic() at which the devices were at drive time start_s
 
     @classmethod
     def from_map(cls, orchard_map: OrchardMap, seed: int = 0, *, alley: int | None = None, direction: int = 1,
@@ -113,8 +115,18 @@ class SimulatedRig:
         return rig
 
     def start(self) -> "SimulatedRig":
-        for name in self.devices:
+        """Starts every device, the camera first: it renders a frame to warm up before its clock
+        starts (seconds on a cold numba cache), and the others start on its heels. `started_s` is
+        the camera's clock zero (without a camera, the moment the first device started), so that
+        drive time = start_s + (monotonic - started_s) for every device within milliseconds."""
+        started = None
+        for name in sorted(self.devices, key=lambda n: n != "camera"):
+            if started is None and name != "camera":
+                started = time.monotonic()
             getattr(self, name).start()
+            if name == "camera":
+                started = self.camera.clock_zero_s
+        self.started_s = started if started is not None else time.monotonic()
         return self
 
     def stop(self) -> None:
