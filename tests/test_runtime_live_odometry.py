@@ -91,3 +91,25 @@ def test_causal_heading_increments_add_up_through_a_turn():
     assert total == pytest.approx(expected, abs=2e-3)  # it lost ~0.4 rad when each end was clamped
     assert odo.imu_heading_at(float(frames[-1])) == pytest.approx(np.angle(np.exp(1j * rate_rps * frames[-1])),
                                                                   abs=1e-3)
+
+
+def test_an_imu_that_stops_does_not_carry_its_noise_into_the_heading():
+    """A still vehicle, yaw noise of ~0.5 degree, receipt jitter, and the last two reports 2 ms
+    apart (read in one go): past the newest report the yaw is carried at the newest samples'
+    least-squares rate, for at most EXTRAPOLATE_S. The last two samples' own slope (0.2 degree in
+    2 ms: 100 deg/s) once turned the particles by 9 degrees a frame after an unplug."""
+    from seetree_appliance.runtime.live_odometry import EXTRAPOLATE_S
+
+    rng = np.random.default_rng(4)
+    odo = LiveOdometry()
+    t = np.arange(0.0, 1.0, 0.01) + rng.uniform(0.0, 0.004, 100)
+    yaw = np.radians(60.0 + rng.normal(0.0, 0.5, 100))
+    t = np.append(t, t[-1] + 0.002)
+    yaw = np.append(yaw, yaw[-1] + np.radians(0.2))
+    for ti, yi in zip(t, yaw):
+        odo.add_imu(float(ti), float(yi))
+    # 3 sigma of a least-squares slope of 11 samples (0.5 deg) over 0.1 s, times EXTRAPOLATE_S:
+    # 0.47 deg. The two-sample slope gives 3 degrees at 0.03 s, and gave 10 at its old 0.1 s cap.
+    for gap_s in (0.005, EXTRAPOLATE_S, 0.3):  # the IMU stopped: frames keep coming
+        carried = odo.imu_heading_at(float(t[-1] + gap_s)) - yaw[-1]
+        assert abs(np.degrees(carried)) < 0.5, (gap_s, np.degrees(carried))

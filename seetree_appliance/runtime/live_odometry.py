@@ -25,7 +25,15 @@ import numpy as np
 from seetree_appliance.odometry.increments import ODOMETRY_SOURCES
 
 USES_IMU = {"wheel": False, "wheel_imu": True, "gnss": True, "visual": True}
-EXTRAPOLATE_S = 0.1  # the longest the IMU yaw is carried past its newest sample
+# The longest the IMU yaw is carried past its newest sample: three 100 Hz periods. The newest is
+# normally at most one period (plus receipt jitter) older than the frame; longer is an IMU that
+# stopped, and its rate's noise would be carried into the particles' heading (it was 0.1 s).
+EXTRAPOLATE_S = 0.03
+# The extrapolation's rate: a least-squares slope over the newest samples within this window.
+# The last two samples alone gave a rate of noise over receipt jitter: two reports 2 ms apart
+# with 0.1 degree between them read as 47 deg/s, and once the IMU stopped (unplugged), 0.1 s of
+# that turned every particle by 9 degrees twice (docs/reliability.md, imu_unplug).
+RATE_WINDOW_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -83,17 +91,34 @@ class LiveOdometry:
 
     def _imu_yaw(self, t_s: float) -> float | None:
         """The unwrapped yaw at `t_s`: interpolated; past the newest sample, extrapolated at the
-        last two samples' rate for up to EXTRAPOLATE_S (the owner applies only the samples up to
+        newest samples' rate (`_imu_rate`) for up to EXTRAPOLATE_S (the owner applies only the samples up to
         a frame, so the newest is up to one IMU period older than the frame)."""
         if not self._imu:
             return None
         t_last, y_last = self._imu[-1]
-        if t_s > t_last and len(self._imu) >= 2:
-            t_prev, y_prev = self._imu[-2]
-            if t_last > t_prev:
-                return y_last + (y_last - y_prev) / (t_last - t_prev) * min(t_s - t_last, EXTRAPOLATE_S)
+        if t_s > t_last:
+            rate = self._imu_rate()
+            return y_last + (rate or 0.0) * min(t_s - t_last, EXTRAPOLATE_S)
         t, yaw = np.array(self._imu).T
         return float(np.interp(t_s, t, yaw))
+
+    def _imu_rate(self) -> float | None:
+        """The yaw rate (rad/s) of the newest samples: the least-squares slope over the last
+        RATE_WINDOW_S; None with fewer than two sample times in it."""
+        t_last = self._imu[-1][0]
+        ts, ys = [], []
+        for t, y in reversed(self._imu):
+            if t < t_last - RATE_WINDOW_S:
+                break
+            ts.append(t)
+            ys.append(y)
+        if len(ts) < 2:
+            return None
+        tt = np.asarray(ts) - np.mean(ts)
+        denom = float(np.dot(tt, tt))
+        if denom <= 0.0:
+            return None
+        return float(np.dot(tt, np.asarray(ys) - np.mean(ys)) / denom)
 
     def _imu_dheading(self, t0: float, t1: float) -> float | None:
         """Yaw(t1) - yaw(t0), where yaw(t0) is the value the previous increment ended on when it
