@@ -410,6 +410,7 @@ class Appliance:
             out[f"{name}_err"] = st["errors"]
             out[f"{name}_queue"] = len(self.threads[name].queue)
         out["observations_queue"] = len(self.observations)
+        out["observations_skipped"] = self.owner.observations_skipped
         out["pending_samples"] = len(self.owner._pending)
         latency = self.owner.latency_ms[-15:]  # about the last second's frames
         out["latency_ms"] = round(max(latency), 1) if latency else "-"
@@ -425,6 +426,7 @@ class Appliance:
                                "sensors": {n: {k: s[k] for k in ("samples", "rate_hz", "errors", "drops")}
                                            for n, s in self.sensor_stats().items()}}
         out["queues"] = {n: len(t.queue) for n, t in self.threads.items()} | {"observations": len(self.observations)}
+        out["observations_skipped"] = self.owner.observations_skipped
         if self.rss_mb:
             warm = [m for t, m in self.rss_mb if t >= 30.0] or [m for _, m in self.rss_mb]
             out["rss_mb"] = {"after_30_s": round(warm[0], 1), "end": round(warm[-1], 1), "max": round(max(warm), 1)}

@@ -76,6 +76,9 @@ SAMPLE_ORDER = {"imu": 0, "wheel": 1, "gnss": 2}
 # With no frame for a while, samples older than this are applied anyway (bounded memory); a
 # frame that arrives later than this after its samples is a stalled pipeline.
 PENDING_LIMIT_S = 2.0
+# A queued frame this much older than the loop's clock is skipped when a newer one waits (_consume):
+# two frames at 15 fps, so that jitter skips nothing and a backlog lasts at most this long.
+OBS_STALE_S = 0.15
 PARTICLE_SAMPLE = 500  # particles in each published snapshot (for the display)
 IMU_FRESH_S = 0.3  # the newest IMU report at a frame's end older than this: no IMU for the frame
 IMU_FROZEN_S = 0.5  # the same quaternion this long ...
@@ -209,6 +212,7 @@ class FilterOwner:
         self._thread = threading.Thread(target=self._run, name="filter-owner", daemon=True)
         self.frames = 0
         self.latency_ms: list[float] = []
+        self.observations_skipped = 0  # stale frames skipped to catch up (_consume)
         self.state = "waiting_for_sensors"
         self.started_from = ""
         self.error: BaseException | None = None
@@ -245,12 +249,23 @@ class FilterOwner:
                     else:
                         self._dead_reckon(self._clock())
                     continue
-                for o in [obs] + self.observations.drain():
-                    self._drain_sensors()
-                    self._on_frame(o)
+                self._consume([obs] + self.observations.drain())
         except Exception as exc:  # recorded for the assembly: a dead owner loop must stop the watchdog
             logger.exception("filter owner loop failed")
             self.error = exc
+
+    def _consume(self, batch: list) -> None:
+        """Steps the filter on the queued observations, oldest first. One older than OBS_STALE_S
+        while a newer one waits is skipped (counted in `observations_skipped`): a loop that fell
+        behind (slow steps on a loaded CPU) catches up on the newest frame instead of publishing
+        estimates a second old. The newest is always stepped, and a trunk stays in view for
+        seconds, so a skipped frame's trunks are in the next."""
+        for i, obs in enumerate(batch):
+            if i < len(batch) - 1 and self._clock() - obs.receipt_s > OBS_STALE_S:
+                self.observations_skipped += 1
+                continue
+            self._drain_sensors()
+            self._on_frame(obs)
 
     def _apply_commands(self) -> None:
         while True:
