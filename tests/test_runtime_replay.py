@@ -144,3 +144,76 @@ def test_a_step_sees_only_the_samples_received_up_to_its_frame():
                for a, b in zip(got_late, got_early))
     moved = math.hypot(got_late[-1].x_m - got_late[0].x_m, got_late[-1].y_m - got_late[0].y_m)
     assert moved > 1.0  # it did drive: ~2.6 s at ~1 m/s
+
+
+def test_a_loop_that_fell_behind_skips_stale_frames_and_steps_the_newest():
+    """runtime/owner.py `_consume`: frames older than OBS_STALE_S are skipped while a newer one
+    waits (a backlog on a loaded CPU made the published estimate 1.25 s old); the newest is always
+    stepped, and a short queue of fresh frames is stepped whole."""
+    from seetree_appliance.config import loads_config
+    from seetree_appliance.orchard.importers import load_any
+    from seetree_appliance.runtime.owner import OBS_STALE_S
+
+    cfg = loads_config((REPO / "seetree_appliance/data/configs/laptop-sim.toml").read_text(), "laptop-sim.toml")
+    orchard = load_any(str(REPO / "maps/demo_orchard.geojson"))
+    now = [0.0]
+    sup = Supervision(cfg.startup, gnss_enabled=False, first_fix_wait_s=0.0)
+    owner = FilterOwner(orchard, filter_factory(orchard, cfg), "wheel_imu", StatusHub(), SampleQueue(1), {},
+                        lambda: {}, sup, required_sensors=(), clock=lambda: now[0])
+    stepped: list[int] = []
+    owner._on_frame = lambda obs: stepped.append(obs.frame_number)
+
+    def frames(first: int, n: int) -> list:
+        return [TrunkObservations((first + k) / 15, first + k, np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool),
+                                  math.nan, 20.0) for k in range(n)]
+
+    backlog = frames(0, 8)  # 0.47 s of frames, the newest just in
+    now[0] = backlog[-1].receipt_s + 0.01
+    owner._consume(backlog)
+    fresh = [f.frame_number for f in backlog if now[0] - f.receipt_s <= OBS_STALE_S]
+    assert stepped == fresh and stepped[-1] == 7 and len(stepped) < len(backlog)
+    assert owner.observations_skipped == len(backlog) - len(fresh)
+    stepped.clear()
+    queued = frames(8, 2)  # jitter: two frames queued, both fresh
+    now[0] = queued[-1].receipt_s + 0.01
+    owner._consume(queued)
+    assert stepped == [8, 9] and owner.observations_skipped == len(backlog) - len(fresh)
+    stepped.clear()
+    late = frames(10, 1)  # the only frame, however old, is stepped
+    now[0] = late[0].receipt_s + 5.0
+    owner._consume(late)
+    assert stepped == [10]
+
+
+def test_replay_truth_compares_each_frame_with_the_simulated_truth_at_its_drive_time(recording, capsys):
+    """tools/replay_truth.py (docs/reliability.md): the drive is rebuilt from the recorded config,
+    and each frame's estimate is compared with the truth at that frame's drive time."""
+    import sys
+
+    sys.path.insert(0, str(REPO / "tools"))
+    import replay_truth
+
+    tmp, _, _ = recording
+    loaded = replay_truth.load(tmp / "recordings")
+    rows = replay_truth.frame_errors(tmp / "recordings", _loaded=loaded)
+    converged = [r for r in rows if r.converged]
+    assert converged
+    # a frame compared with the truth of another moment would be off by 0.4 m a second
+    assert float(np.median([r.error_m for r in converged])) < 0.2, converged
+    assert max(r.error_m for r in converged) < 0.5, converged
+    shifted = replay_truth.frame_errors(tmp / "recordings", 1, _loaded=loaded)
+    assert len(shifted) == len(rows) and [r.error_m for r in shifted] != [r.error_m for r in rows], (rows, shifted)
+    published = replay_truth.published_errors(loaded)
+    assert published and all(p.latency_s >= 0.0 for p in published)
+    # the recorded estimates are the replayed ones: the same distances from their frames' truth
+    by_time = {round(r.drive_time_s, 6): r.error_m for r in converged}
+    matched = [(p.frame_error_m, by_time[round(p.frame_drive_time_s, 6)]) for p in published
+               if round(p.frame_drive_time_s, 6) in by_time]
+    assert len(matched) >= 0.9 * len(published)
+    assert all(abs(a - b) < 1e-6 for a, b in matched)
+    assert replay_truth.main([str(tmp / "recordings"), "--seeds", "2", "--published"]) == 0
+    out = capsys.readouterr().out
+    assert "seeds +0:" in out and "seeds +1000:" in out and "2 replays converged in the window" in out
+    assert "published: " in out and "latency median" in out
+    with pytest.raises(SystemExit, match="--seeds must be at least 1"):
+        replay_truth.main([str(tmp / "recordings"), "--seeds", "0"])
