@@ -28,24 +28,14 @@ def results():
     return {r.scenario: r for r in run_fault_suite(list(LIVE), emit=print)}
 
 
-# Known miss, not hidden (docs/reliability.md): a fresh-clone CI at 8e967c3 (2026-12-14 00:03 UTC,
-# quiet 2-core VM) had one converged estimate 0.506 m off (limit 0.5 m) after imu_unplug, and 1 of
-# 40 repeated runs at 05f26cd was 0.507 m off, across the row, while the wheels bridged the IMU
-# (tools/fault_repeats.py). Issue #8 stays open on it.
-_FLAKY = {"imu_unplug": "after the IMU unplug one converged estimate was 0.506 m off once (limit 0.5 m)"}
-
-
 @pytest.mark.parametrize("name", LIVE)
 def test_each_device_and_disk_fault_is_survived_with_nothing_lost_and_localization_kept(results, name):
     r = results[name]
     assert r.survived, r.detail
     assert not r.data_lost, r.detail
-    kept = r.localization_kept and r.recovery_s <= RECOVERY_LIMIT_S and r.worst_error_m <= 0.5
-    if not kept and name in _FLAKY:  # reported with what the miss was made of (`make test` shows xfails: -rxX)
-        pytest.xfail(f"{_FLAKY[name]}; this time: worst {r.worst_error_m:.3f} m, recovery {r.recovery_s:.2f} s; "
-                     f"{r.detail}")
+    # imu_unplug was a known miss (0.506 m once in CI) until 32283e7 and a819d45 (docs/reliability.md)
     assert r.localization_kept, (r.worst_error_m, r.recovery_s, r.detail)
-    assert r.recovery_s <= RECOVERY_LIMIT_S and r.worst_error_m <= 0.5
+    assert r.recovery_s <= RECOVERY_LIMIT_S and r.worst_error_m <= 0.5, (r.worst_error_m, r.recovery_s, r.detail)
 
 
 def test_the_faults_were_noticed_the_way_they_should_be(results):
