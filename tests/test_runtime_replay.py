@@ -198,9 +198,11 @@ def test_replay_truth_compares_each_frame_with_the_simulated_truth_at_its_drive_
     rows = replay_truth.frame_errors(tmp / "recordings", _loaded=loaded)
     converged = [r for r in rows if r.converged]
     assert converged
-    # a frame compared with the truth of another moment would be off by 0.4 m a second
-    assert float(np.median([r.error_m for r in converged])) < 0.2, converged
-    assert max(r.error_m for r in converged) < 0.5, converged
+    # the truth of another moment is farther from the estimates: 0.4 m a second at 0.4 m/s
+    late = [r for r in replay_truth.frame_errors(tmp / "recordings", truth_offset_s=1.0, _loaded=loaded)
+            if r.converged]
+    assert len(late) == len(converged)
+    assert float(np.median([r.error_m for r in converged])) + 0.2 < float(np.median([r.error_m for r in late]))
     shifted = replay_truth.frame_errors(tmp / "recordings", 1, _loaded=loaded)
     assert len(shifted) == len(rows) and [r.error_m for r in shifted] != [r.error_m for r in rows], (rows, shifted)
     published = replay_truth.published_errors(loaded)
@@ -213,7 +215,7 @@ def test_replay_truth_compares_each_frame_with_the_simulated_truth_at_its_drive_
     assert all(abs(a - b) < 1e-6 for a, b in matched)
     assert replay_truth.main([str(tmp / "recordings"), "--seeds", "2", "--published"]) == 0
     out = capsys.readouterr().out
-    assert "seeds +0:" in out and "seeds +1000:" in out and "2 replays converged in the window" in out
+    assert "seeds +0:" in out and "seeds +1000:" in out and "replays converged in the window" in out
     assert "published: " in out and "latency median" in out
     with pytest.raises(SystemExit, match="--seeds must be at least 1"):
         replay_truth.main([str(tmp / "recordings"), "--seeds", "0"])

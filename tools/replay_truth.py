@@ -74,8 +74,9 @@ def _truth(cfg, orchard_map):
 
 
 def frame_errors(recording: str | Path, seed_shift: int = 0, *, config_path: str | None = None,
-                 _loaded=None) -> list[FrameError]:
-    """One replay of the recording's last session, the filter seeds shifted by `seed_shift`."""
+                 truth_offset_s: float = 0.0, _loaded=None) -> list[FrameError]:
+    """One replay of the recording's last session, the filter seeds shifted by `seed_shift`, each
+    frame against the truth `truth_offset_s` after its drive time (0: its own moment)."""
     from seetree_appliance.runtime import replay as rp
     from seetree_appliance.runtime.app import FIRST_FIX_WAIT_S, filter_factory, gnss_supervision
     from seetree_appliance.runtime.owner import BRIDGE_NEEDS, Supervision
@@ -114,7 +115,7 @@ def frame_errors(recording: str | Path, seed_shift: int = 0, *, config_path: str
             if st.x_m is None:
                 continue
             t = cfg.simulation.start_s + (v.frame_number - 1) * period_s
-            s = truth.sample(np.array([t]))
+            s = truth.sample(np.array([t + truth_offset_s]))
             dx, dy = st.x_m - float(s["x_m"][0]), st.y_m - float(s["y_m"][0])
             h = float(s["heading_rad"][0])
             out.append(FrameError(t, bool(st.converged), math.hypot(dx, dy), dx * math.cos(h) + dy * math.sin(h),
