@@ -57,20 +57,10 @@ def _session(recording: Path):
     return name, meta, list(read_recording(recording, session=name).records())
 
 
-def _truth(cfg, orchard_map):
-    """The drive the simulated devices followed, built as the appliance builds its rig."""
-    from seetree_appliance.sim.config import SimConfig
-    from seetree_appliance.sim.rig import SimulatedRig
-
-    base = SimConfig.default()
-    cam = cfg.camera
-    sim_cam = replace(base.camera, mount_x_m=cam.lever_arm_x_m, mount_y_m=cam.lever_arm_y_m,
-                      mount_yaw_deg=cam.yaw_deg, fps=float(cam.fps))
-    sim = cfg.simulation
-    rig = SimulatedRig.from_map(orchard_map, seed=sim.seed, sim_config=replace(base, camera=sim_cam), devices=(),
-                                drive=sim.drive, row_lead_m=sim.row_lead_m, next_row_m=sim.next_row_m,
-                                serpentine_rows=sim.serpentine_rows, start_s=sim.start_s)
-    return rig.run.truth
+def _along_across(dx: float, dy: float, heading_rad: float) -> tuple[float, float]:
+    """An error (estimate - truth) along the truth's heading and to its left."""
+    c, si = math.cos(heading_rad), math.sin(heading_rad)
+    return dx * c + dy * si, -dx * si + dy * c
 
 
 def frame_errors(recording: str | Path, seed_shift: int = 0, *, config_path: str | None = None,
@@ -78,25 +68,12 @@ def frame_errors(recording: str | Path, seed_shift: int = 0, *, config_path: str
     """One replay of the recording's last session, the filter seeds shifted by `seed_shift`, each
     frame against the truth `truth_offset_s` after its drive time (0: its own moment)."""
     from seetree_appliance.runtime import replay as rp
-    from seetree_appliance.runtime.app import FIRST_FIX_WAIT_S, filter_factory, gnss_supervision
-    from seetree_appliance.runtime.owner import BRIDGE_NEEDS, Supervision
-    from seetree_appliance.runtime.status import StatusHub
-    from seetree_appliance.sensors.thread import SampleQueue
 
     recording = Path(recording)
     if _loaded is None:
         _loaded = load(recording, config_path)
     cfg, orchard_map, truth, meta, records = _loaded
-    sensors = tuple(n for n, src in (("camera", cfg.camera.source), ("gnss", cfg.gnss.source),
-                                     ("imu", cfg.imu.source), ("wheel", cfg.wheel.source)) if src != "none")
-    assembled_s = float(meta.get("assembled_monotonic_s", "nan"))
-    health, selector = gnss_supervision(orchard_map, cfg, sensors, cfg.localization.odometry,
-                                        assembled_s if math.isfinite(assembled_s) else -math.inf)
-    sup = Supervision(cfg.startup, None, None, health, selector, gnss_enabled="gnss" in sensors,
-                      first_fix_wait_s=FIRST_FIX_WAIT_S)
-    owner = rp._ReplayOwner(orchard_map, filter_factory(orchard_map, cfg), cfg.localization.odometry, StatusHub(),
-                            SampleQueue(1), {}, lambda: {}, sup, required_sensors=())
-    owner.bridge_sources = tuple(s for s, needs in BRIDGE_NEEDS.items() if all(n in sensors for n in needs))
+    owner = rp.replay_owner(cfg, orchard_map, meta)
     period_s = 1.0 / float(cfg.camera.fps)
     out: list[FrameError] = []
     for rec in records:
@@ -106,10 +83,7 @@ def frame_errors(recording: str | Path, seed_shift: int = 0, *, config_path: str
         elif kind == "filter":
             if seed_shift and v.kind == "initialize":
                 v = replace(v, seed=v.seed + seed_shift * SEED_STRIDE)
-            if v.phase == "command":
-                owner.apply_event(v)
-            else:
-                (owner.before if v.phase == "before_frame" else owner.after).setdefault(v.frame_number, []).append(v)
+            owner.schedule(v)
         elif kind == "trunks":
             st = owner._on_frame(v)
             if st.x_m is None:
@@ -118,8 +92,8 @@ def frame_errors(recording: str | Path, seed_shift: int = 0, *, config_path: str
             s = truth.sample(np.array([t + truth_offset_s]))
             dx, dy = st.x_m - float(s["x_m"][0]), st.y_m - float(s["y_m"][0])
             h = float(s["heading_rad"][0])
-            out.append(FrameError(t, bool(st.converged), math.hypot(dx, dy), dx * math.cos(h) + dy * math.sin(h),
-                                  -dx * math.sin(h) + dy * math.cos(h), owner._step_source, len(v.width_m),
+            out.append(FrameError(t, bool(st.converged), math.hypot(dx, dy), *_along_across(dx, dy, h),
+                                  owner._step_source, len(v.width_m),
                                   int(st.n_particles or 0)))
     return out
 
@@ -155,8 +129,8 @@ def published_errors(loaded) -> list[PublishedError]:
         tr = truth.sample(np.array([t_pub, t_frame]))
         dx, dy = s.x_m - float(tr["x_m"][0]), s.y_m - float(tr["y_m"][0])
         h = float(tr["heading_rad"][0])
-        out.append(PublishedError(t_pub, math.hypot(dx, dy), dx * math.cos(h) + dy * math.sin(h),
-                                  -dx * math.sin(h) + dy * math.cos(h), s.monotonic_s - receipts[s.frame_number],
+        out.append(PublishedError(t_pub, math.hypot(dx, dy), *_along_across(dx, dy, h),
+                                  s.monotonic_s - receipts[s.frame_number],
                                   math.hypot(s.x_m - float(tr["x_m"][1]), s.y_m - float(tr["y_m"][1])), t_frame))
     return out
 
@@ -165,6 +139,7 @@ def load(recording: Path, config_path: str | None = None):
     """(config, map, truth, metadata, records) of the recording's last session."""
     from seetree_appliance.errors import DataError
     from seetree_appliance.orchard.importers import load_any
+    from seetree_appliance.runtime.app import simulated_rig
     from seetree_appliance.runtime.replay import _config_for
 
     name, meta, records = _session(recording)
@@ -173,7 +148,8 @@ def load(recording: Path, config_path: str | None = None):
         raise DataError(f"recording {recording}: session {name} did not run on simulated devices, so it has no "
                         f"simulated truth to compare with")
     orchard_map = load_any(cfg.map.path)
-    return cfg, orchard_map, _truth(cfg, orchard_map), meta, records
+    # the drive the simulated devices followed, built as the appliance builds its rig
+    return cfg, orchard_map, simulated_rig(orchard_map, cfg, devices=()).run.truth, meta, records
 
 
 def worst(rows: list[FrameError], from_s: float = -math.inf, to_s: float = math.inf) -> FrameError | None:

@@ -48,6 +48,24 @@ def resident_mb() -> float:
         return 0.0
 
 
+def simulated_rig(orchard_map, cfg: AppConfig, devices: tuple[str, ...]):
+    """The simulated devices of the config's `[simulation]` drive (devices=(): the drive alone,
+    its truth for tools/replay_truth.py). ValueError where start_s is past the drive's end."""
+    from seetree_appliance.sim.config import SimConfig
+    from seetree_appliance.sim.rig import SimulatedRig
+
+    base = SimConfig.default()
+    cam = cfg.camera
+    # The simulated camera sits where the config says the real one does.
+    sim_cam = replace(base.camera, mount_x_m=cam.lever_arm_x_m, mount_y_m=cam.lever_arm_y_m,
+                      mount_yaw_deg=cam.yaw_deg, fps=float(cam.fps))
+    sim = cfg.simulation
+    return SimulatedRig.from_map(orchard_map, seed=sim.seed, sim_config=replace(base, camera=sim_cam),
+                                 camera_preset=f"{cam.width_px}x{cam.height_px}@{cam.fps}", devices=devices,
+                                 drive=sim.drive, row_lead_m=sim.row_lead_m, next_row_m=sim.next_row_m,
+                                 serpentine_rows=sim.serpentine_rows, start_s=sim.start_s)
+
+
 class Appliance:
     def __init__(self, cfg: AppConfig, source: str = "<config>", *, clock: Callable[[], float] = time.monotonic,
                  emit: Callable[[str], None] | None = None, print_interval_s: float = 1.0) -> None:
@@ -122,20 +140,8 @@ class Appliance:
         devices = self._sim_devices()
         if not devices:
             return None
-        from seetree_appliance.sim.config import SimConfig
-        from seetree_appliance.sim.rig import SimulatedRig
-
-        base = SimConfig.default()
-        cam = self.cfg.camera
-        # The simulated camera sits where the config says the real one does.
-        sim_cam = replace(base.camera, mount_x_m=cam.lever_arm_x_m, mount_y_m=cam.lever_arm_y_m,
-                          mount_yaw_deg=cam.yaw_deg, fps=float(cam.fps))
-        sim = self.cfg.simulation
         try:
-            return SimulatedRig.from_map(self.map, seed=sim.seed, sim_config=replace(base, camera=sim_cam),
-                                         camera_preset=f"{cam.width_px}x{cam.height_px}@{cam.fps}", devices=devices,
-                                         drive=sim.drive, row_lead_m=sim.row_lead_m, next_row_m=sim.next_row_m,
-                                         serpentine_rows=sim.serpentine_rows, start_s=sim.start_s)
+            return simulated_rig(self.map, self.cfg, devices)
         except ValueError as exc:  # start_s past the drive's end
             raise ConfigError(self.source, str(exc), section="simulation", key="start_s") from None
 
@@ -288,12 +294,13 @@ class Appliance:
             logger.info("%s on %s:%d", name, *server.address)
         if self.display is not None:
             self.display.announce(self.emit)
-        self._t0 = self._clock()
         if self.rig is not None:
             self.rig.start()
             # The simulated drive's time zero is the devices' (after the camera's warm-up render,
             # which takes seconds on a cold numba cache), in this app's clock.
             self._t0 = self._clock() - (time.monotonic() - self.rig.started_s)
+        else:
+            self._t0 = self._clock()
         for t in self.threads.values():
             t.start()
         self.perception.start()

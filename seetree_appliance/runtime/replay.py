@@ -79,6 +79,13 @@ class _ReplayOwner(FilterOwner):
             raise DataError(f"filter event of kind {ev.kind!r} (frame {ev.frame_number}): this version does not "
                             f"know it")
 
+    def schedule(self, ev: FilterEvent) -> None:
+        """A recorded event: a command now (it came between frames), the others at their frame."""
+        if ev.phase == "command":
+            self.apply_event(ev)
+        else:
+            (self.before if ev.phase == "before_frame" else self.after).setdefault(ev.frame_number, []).append(ev)
+
     def _start(self, obs: Any) -> bool:
         events = self.before.pop(obs.frame_number, [])
         for ev in events:
@@ -205,17 +212,12 @@ def replay_recording(path: str | Path, *, session: str | None = None, config_pat
     return out
 
 
-def _replay_session(path: Path, name: str, meta: dict[str, str], config_path, map_path, model_path,
-                    observations: str, check_files: bool, progress) -> SessionReplay:
-    from seetree_appliance.orchard.importers import load_any
+def replay_owner(cfg, orchard_map, meta: dict[str, str]) -> _ReplayOwner:
+    """The filter loop as the recorded config set it up: its odometry, GNSS supervision and
+    bridging sources (the live loop's came from its sensor queues; here from the config)."""
     from seetree_appliance.runtime.app import FIRST_FIX_WAIT_S, filter_factory, gnss_supervision
-    from seetree_appliance.runtime.recording_reader import read_recording
+    from seetree_appliance.runtime.owner import BRIDGE_NEEDS
 
-    cfg, where = _config_for(meta, path, config_path)
-    map_file = map_path or cfg.map.path
-    if check_files and map_path is None:
-        _check_file("map", map_file, meta.get("map_sha256", ""), "--map")
-    orchard_map = load_any(map_file)
     odometry = cfg.localization.odometry
     sensors = tuple(n for n, src in (("camera", cfg.camera.source), ("gnss", cfg.gnss.source),
                                      ("imu", cfg.imu.source), ("wheel", cfg.wheel.source)) if src != "none")
@@ -224,13 +226,23 @@ def _replay_session(path: Path, name: str, meta: dict[str, str], config_path, ma
                                         assembled_s if math.isfinite(assembled_s) else -math.inf)
     sup = Supervision(cfg.startup, None, None, health, selector, gnss_enabled="gnss" in sensors,
                       first_fix_wait_s=FIRST_FIX_WAIT_S)
-    hub = StatusHub()
-    owner = _ReplayOwner(orchard_map, filter_factory(orchard_map, cfg), odometry, hub, SampleQueue(1), {},
+    owner = _ReplayOwner(orchard_map, filter_factory(orchard_map, cfg), odometry, StatusHub(), SampleQueue(1), {},
                          lambda: {}, sup, required_sensors=())
-    from seetree_appliance.runtime.owner import BRIDGE_NEEDS
-
-    # the live loop's bridging sources came from its sensor queues; here from the recorded config
     owner.bridge_sources = tuple(src for src, needs in BRIDGE_NEEDS.items() if all(n in sensors for n in needs))
+    return owner
+
+
+def _replay_session(path: Path, name: str, meta: dict[str, str], config_path, map_path, model_path,
+                    observations: str, check_files: bool, progress) -> SessionReplay:
+    from seetree_appliance.orchard.importers import load_any
+    from seetree_appliance.runtime.recording_reader import read_recording
+
+    cfg, where = _config_for(meta, path, config_path)
+    map_file = map_path or cfg.map.path
+    if check_files and map_path is None:
+        _check_file("map", map_file, meta.get("map_sha256", ""), "--map")
+    orchard_map = load_any(map_file)
+    owner = replay_owner(cfg, orchard_map, meta)
     worker = None
     if observations == "auto":
         worker = _perception_worker(cfg, meta, model_path, check_files)
@@ -248,10 +260,7 @@ def _replay_session(path: Path, name: str, meta: dict[str, str], config_path, ma
                 statuses[v.frame_number] = v
         elif kind == "filter":
             rep.events += 1
-            if v.phase == "command":
-                owner.apply_event(v)
-            else:
-                (owner.before if v.phase == "before_frame" else owner.after).setdefault(v.frame_number, []).append(v)
+            owner.schedule(v)
         elif kind == "trunks":
             obs = v
             frame = frames.pop(v.frame_number, None)

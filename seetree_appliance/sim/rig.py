@@ -119,14 +119,10 @@ class SimulatedRig:
         starts (seconds on a cold numba cache), and the others start on its heels. `started_s` is
         the camera's clock zero (without a camera, the moment the first device started), so that
         drive time = start_s + (monotonic - started_s) for every device within milliseconds."""
-        started = None
+        first_start_s = time.monotonic()
         for name in sorted(self.devices, key=lambda n: n != "camera"):
-            if started is None and name != "camera":
-                started = time.monotonic()
             getattr(self, name).start()
-            if name == "camera":
-                started = self.camera.clock_zero_s
-        self.started_s = started if started is not None else time.monotonic()
+        self.started_s = self.camera.clock_zero_s if "camera" in self.devices else first_start_s
         return self
 
     def stop(self) -> None:
