@@ -38,7 +38,7 @@ def _drive(pf, inc):
     return pf.x[0], pf.y[0], pf.th[0]
 
 
-@pytest.mark.parametrize("source", ["wheel", "wheel_imu", "gnss", "visual"])
+@pytest.mark.parametrize("source", ["wheel", "wheel_imu", "gnss", "gnss_velocity", "visual"])
 def test_each_motion_model_follows_ground_truth_arc(block_map, source):
     t, x, y, th, v, w = _arc_truth()
     frame_t = np.arange(0.0, t[-1] + 1e-9, 0.1)
@@ -49,6 +49,10 @@ def test_each_motion_model_follows_ground_truth_arc(block_map, source):
     elif source == "gnss":
         gt = t[::10]
         inc = odo.gnss_increments(frame_t, gt, x[::10], y[::10], t, odo.wrap_angle(th))
+    elif source == "gnss_velocity":  # the receiver's velocity at 10 Hz, held between epochs
+        gt = t[::10]
+        inc = odo.gnss_increments(frame_t, gt, None, None, t, odo.wrap_angle(th),
+                                  (v * np.cos(th))[::10], (v * np.sin(th))[::10])
     else:
         vo = np.concatenate([[np.nan], np.full(len(frame_t) - 1, 0.4 * 0.1)])
         inc = odo.visual_increments(frame_t, vo, t, odo.wrap_angle(th))
@@ -56,8 +60,36 @@ def test_each_motion_model_follows_ground_truth_arc(block_map, source):
     px, py, pth = _drive(pf, inc)
     err = math.hypot(px - 200.0 - x[-1], py - 200.0 - y[-1])
     # 8 m of arc: the GNSS projection keeps only the along-heading part of each chord.
-    assert err < (0.02 if source == "gnss" else 0.005), err
+    assert err < (0.02 if source.startswith("gnss") else 0.005), err
     assert abs(odo.wrap_angle(pth - th[-1])) < 1e-3
+
+
+def test_gnss_velocity_odometry_ignores_the_fixes_offset_and_is_held_at_most_half_a_second():
+    frame_t = np.arange(0.0, 10.0 + 1e-9, 0.1)
+    gt = np.arange(0.0, 10.0 + 1e-9, 0.1)
+    heading = np.zeros_like(gt)
+    offset = 0.05 * gt  # the fixes walk away at 5 cm/s (a drifting offset); the velocity does not
+    fixes = odo.gnss_increments(frame_t, gt, 0.4 * gt + offset, 0 * gt, gt, heading)
+    vel = odo.gnss_increments(frame_t, gt, 0.4 * gt + offset, 0 * gt, gt, heading,
+                              np.full_like(gt, 0.4), np.zeros_like(gt))
+    assert fixes.distance_m.sum() == pytest.approx(4.5, abs=1e-9)
+    assert vel.distance_m.sum() == pytest.approx(4.0, abs=1e-9)
+    # A receiver that stops at 2 s: its last velocity carries 0.5 s, then nothing moves.
+    stop = gt <= 2.0
+    held = odo.gnss_increments(frame_t, gt[stop], None, None, gt, heading,
+                               np.full(stop.sum(), 0.4), np.zeros(stop.sum()))
+    assert held.distance_m.sum() == pytest.approx(0.4 * 2.5, abs=1e-9)
+    assert np.all(held.distance_m[frame_t > 2.5 + 1e-9] == 0.0)
+
+
+def test_speed_and_course_become_a_map_velocity_with_the_grid_convergence():
+    vx, vy = odo.velocity_from_speed_course([1.0, 2.0], [0.0, 90.0], 0.0)
+    assert np.allclose(vx, [0.0, 2.0], atol=1e-12) and np.allclose(vy, [1.0, 0.0], atol=1e-12)
+    # Convergence -2 deg: true north lies 2 deg clockwise of grid north (as east of a UTM zone's
+    # central meridian), so driving due north moves a little grid-east: map heading 88 deg.
+    vx, vy = odo.velocity_from_speed_course(1.0, 0.0, math.radians(-2.0))
+    assert math.degrees(math.atan2(vy, vx)) == pytest.approx(88.0, abs=1e-9)
+    assert vx == pytest.approx(math.sin(math.radians(2.0)), abs=1e-12)
 
 
 def test_plain_wheel_odometry_drifts_when_its_yaw_rate_is_biased(block_map):

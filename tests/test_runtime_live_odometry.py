@@ -19,10 +19,10 @@ def drive():
     world = World.from_map(block_map(n_rows=4, trees_per_row=30), SimConfig.default(), np.random.default_rng(1))
     traj = standard_turns(world, 1, np.random.default_rng(2))[0]  # a headland turn: heading changes a lot
     sim = simulate_run(world, traj, world.config, np.random.default_rng(3))
-    return sim, rundata_from_sim(sim, "turn")
+    return sim, rundata_from_sim(sim, "turn"), rundata_from_sim(sim, "turn", gnss_method="fixes")
 
 
-def _live(sim) -> LiveOdometry:
+def _live(sim, gnss_velocity: bool = True) -> LiveOdometry:
     odo = LiveOdometry(history_s=1e9)
     events = ([(t, "w", i) for i, t in enumerate(sim.wheel.t_s)] + [(t, "i", i) for i, t in enumerate(sim.imu.t_s)]
               + [(t, "g", i) for i, t in enumerate(sim.gnss.t_s)])
@@ -32,16 +32,18 @@ def _live(sim) -> LiveOdometry:
         elif kind == "i":
             odo.add_imu(t, sim.imu.yaw_rad[i])
         else:
-            odo.add_gnss(t, sim.gnss.x_m[i], sim.gnss.y_m[i])
+            v = sim.gnss.velocity_xy_mps[i] if gnss_velocity else (None, None)
+            odo.add_gnss(t, sim.gnss.x_m[i], sim.gnss.y_m[i], *v)
     return odo
 
 
-@pytest.mark.parametrize("source", ["wheel", "wheel_imu", "gnss"])
+@pytest.mark.parametrize("source", ["wheel", "wheel_imu", "gnss", "gnss_fixes"])
 def test_live_increments_match_the_recorded_ones(drive, source):
-    sim, run = drive
-    odo = _live(sim)
+    sim, run, run_fixes = drive
+    odo = _live(sim, gnss_velocity=source != "gnss_fixes")
     t = run.frame_t_s
-    ref = run.increments[source]
+    ref = run_fixes.increments["gnss"] if source == "gnss_fixes" else run.increments[source]
+    source = "gnss" if source == "gnss_fixes" else source
     k = np.arange(5, len(t), 7)
     got = [odo.increment(source, t[i - 1], t[i]) for i in k]
     assert all(g is not None for g in got)
@@ -113,3 +115,18 @@ def test_an_imu_that_stops_does_not_carry_its_noise_into_the_heading():
     for gap_s in (0.005, EXTRAPOLATE_S, 0.3):  # the IMU stopped: frames keep coming
         carried = odo.imu_heading_at(float(t[-1] + gap_s)) - yaw[-1]
         assert abs(np.degrees(carried)) < 0.5, (gap_s, np.degrees(carried))
+
+
+def test_gnss_uses_the_receivers_velocity_only_where_every_epoch_has_one():
+    odo = LiveOdometry()
+    for t in np.arange(0, 3.01, 0.01):
+        odo.add_imu(t, 0.0)
+    for k, t in enumerate(np.arange(0.0, 3.01, 0.1)):
+        # fixes drift 0.1 m/s faster than the receiver's velocity says; epoch 15 has no speed/course
+        v = (None, None) if k == 15 else (0.4, 0.0)
+        odo.add_gnss(t, 0.5 * t, 0.0, *v)
+    assert odo.increment("gnss", 0.2, 1.2).distance_m == pytest.approx(0.4, abs=1e-9)
+    assert odo.increment("gnss", 1.2, 1.7).distance_m == pytest.approx(0.25, abs=1e-9)  # fixes across epoch 15
+    assert odo.increment("gnss", 1.7, 2.2).distance_m == pytest.approx(0.2, abs=1e-9)
+    # the receiver stops reporting after 3.0 s: its velocity is carried 0.5 s, then nothing moves
+    assert odo.increment("gnss", 2.95, 4.0).distance_m == pytest.approx(0.4 * 0.55, abs=1e-9)

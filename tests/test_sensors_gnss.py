@@ -16,6 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from seetree_appliance.errors import DeviceError
+from seetree_appliance.odometry.increments import velocity_from_speed_course
 from seetree_appliance.sensors.gnss_nmea import (
     KNOTS_TO_MPS,
     EpochMerger,
@@ -117,6 +118,14 @@ def test_a_20_s_drive_arrives_at_10_hz_with_every_position_exact_to_1e_7_deg(sim
         assert f.lat_sd_m == pytest.approx(e.lat_sd_m, abs=6e-4) and f.lon_sd_m == pytest.approx(e.lon_sd_m, abs=6e-4)
         assert f.date_utc == "2026-06-15"
         assert f.device_time_s == pytest.approx(e.device_time_s, abs=1e-9)
+    # speed and course are the receiver's simulated velocity: back to the map frame, as the owner does
+    frame = sim_run.world.frame
+    conv = frame.grid_convergence_rad(fixes[2].lon_deg, fixes[2].lat_deg)
+    vx, vy = velocity_from_speed_course([f.speed_mps for f in fixes[2:]], [f.course_deg for f in fixes[2:]], conv)
+    want = np.array([sim_run.gnss.velocity_xy_mps[sent[round(f.device_time_s, 3)].epoch.fix_index] for f in fixes[2:]])
+    assert np.abs(np.column_stack([vx, vy]) - want).max() < 2e-3  # NMEA's 0.001 kn and 0.01 deg
+    assert not np.allclose(want, sim_run.gnss.antenna_velocity_xy_mps[[sent[round(f.device_time_s, 3)].epoch.fix_index
+                                                                       for f in fixes[2:]]], atol=0.01)
     assert 0.3 < np.median([f.speed_mps for f in fixes]) < 0.5
     # a drive along a row at 58 deg from grid east: a course near 32 deg from true north
     assert abs(np.median([f.course_deg for f in fixes]) - 32.0) < 3.0

@@ -100,6 +100,30 @@ def test_gnss_offset_is_tenths_of_a_metre_and_changes_over_minutes(world):
     assert np.median(rate) < 0.05
 
 
+def test_gnss_velocity_is_the_antennas_plus_its_own_noise_and_leaves_the_fixes_alone(world):
+    antenna = dataclasses.replace(world.config.gnss, antenna_x_m=0.8, antenna_y_m=0.3)
+    cfg = dataclasses.replace(world.config, gnss=antenna)
+    tr = standard_turns(world, 1, np.random.default_rng(5))[0]  # a turn: the lever arm sweeps
+    g = simulate_run(world, tr, cfg, np.random.default_rng(6)).gnss
+    # The truth velocity is the derivative of the true antenna positions, lever arm included.
+    fd = np.gradient(g.antenna_xy_m, g.t_s, axis=0)[2:-2]
+    assert np.abs(fd - g.antenna_velocity_xy_mps[2:-2]).max() < 0.005
+    truth = tr.sample(g.t_s)
+    vehicle = truth["v_mps"][:, None] * np.column_stack([np.cos(truth["heading_rad"]), np.sin(truth["heading_rad"])])
+    assert np.hypot(*(g.antenna_velocity_xy_mps - vehicle).T).max() > 0.05  # the sweep is really there
+    err = g.velocity_xy_mps - g.antenna_velocity_xy_mps
+    expected_sd = np.hypot(antenna.velocity_noise_sd_mps, antenna.velocity_bias_sd_mps)
+    assert err.std(axis=0) == pytest.approx([expected_sd] * 2, rel=0.15)
+    # White noise dominates epoch to epoch; the slow term is what survives averaging.
+    assert np.abs(err.mean(axis=0)).max() < 5 * antenna.velocity_bias_sd_mps
+    # Velocity draws come from their own stream: the fixes do not depend on them.
+    quiet = dataclasses.replace(cfg, gnss=dataclasses.replace(antenna, velocity_noise_sd_mps=0.0,
+                                                               velocity_bias_sd_mps=0.0))
+    g0 = simulate_run(world, tr, quiet, np.random.default_rng(6)).gnss
+    assert np.array_equal(g0.x_m, g.x_m) and np.array_equal(g0.y_m, g.y_m)
+    assert np.allclose(g0.velocity_xy_mps, g.antenna_velocity_xy_mps, atol=1e-12)
+
+
 def test_ou_process_has_the_stationary_sd_and_time_constant():
     t = np.arange(0, 200000, 1.0)
     x = ou_process(t, 0.4, 120.0, np.random.default_rng(0), dims=1)[:, 0]

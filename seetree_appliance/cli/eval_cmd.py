@@ -28,6 +28,9 @@ def register(subparsers) -> None:
                         "built by `seetree map build`); trials are scored on poses, so the ids may differ")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated world, drives and trials")
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    p.add_argument("--gnss-odometry", default="velocity", choices=("velocity", "fixes"),
+                   help="the GNSS odometry's motion: the receiver's velocity (default) or the displacement "
+                        "between fixes (the paper's)")
     p.add_argument("--sim-config", help="TOML overriding the simulator's noise (see `seetree sim defaults`)")
     p.add_argument("--json", help="write the results JSON here")
     p.add_argument("--markdown", help="write the tables (Markdown) here")
@@ -103,7 +106,7 @@ def _eval(args) -> int:
                              progress_factory=lambda n, desc: tqdm(total=n, desc=desc, leave=False,
                                                                    unit="drive" if desc.startswith("sim") else "frame"),
                              perception=perception, workers=args.workers, render_cache=args.render_cache,
-                             world_map_path=args.world_map)
+                             world_map_path=args.world_map, gnss_method=args.gnss_odometry)
     orchard_map, runs, tasks, cfg, title = ev.orchard_map, ev.runs, ev.tasks, ev.config, ev.title
     if not tasks:
         raise SeeTreeError("no trials to run: check --starts/--trials/--turns and --scenarios")
@@ -115,7 +118,7 @@ def _eval(args) -> int:
     print(f"\n{title}: {len(result.trials)} trials in {elapsed:.0f} s\n")
     print(tables)
     extra = {"map": args.map, "world_map": args.world_map, "seed": args.seed, "observations": args.observations,
-             "visual_odometry": args.visual_odometry, "title": title, "trials_run": len(result.trials), "run_time_s": round(elapsed, 1),
+             "visual_odometry": args.visual_odometry, "gnss_odometry": args.gnss_odometry, "title": title, "trials_run": len(result.trials), "run_time_s": round(elapsed, 1),
              "workers": args.workers or os.cpu_count()}
     if args.json:
         report.write_json(rows, args.json, extra)

@@ -25,7 +25,8 @@ class EvaluationSetup:
 def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, traversals: int,
               odometry: tuple[str, ...], scenarios: tuple[str, ...], sim_config_path: str | None = None,
               progress_factory=None, perception=None, workers: int | None = None,
-              render_cache: str | None = None, world_map_path: str | None = None) -> EvaluationSetup:
+              render_cache: str | None = None, world_map_path: str | None = None,
+              gnss_method: str = "velocity") -> EvaluationSetup:
     """Simulate the drives behind a map and lay out the paper's trials on them.
 
     `progress_factory(total, desc)`, when given, returns a context manager with `update(n)`.
@@ -34,6 +35,7 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
     `world_map_path`, when given, is the truth: the world is that map exactly (no simulated
     mapping error), while the filter localizes in `map_path` (e.g. a map built from a drive,
     whose ids differ; trials are scored on poses only), taken into the world map's frame.
+    `gnss_method`: the GNSS odometry's motion, "velocity" (the receiver's) or "fixes" (the paper's).
     """
     from dataclasses import replace
 
@@ -55,10 +57,11 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
     if progress_factory is not None:
         with progress_factory((traversals if in_row else 0) + n_turns, "simulating drives") as bar:
             world, runs, sims = simulate_drives(world_map, sim_config, seed, traversals, n_turns,
-                                                progress=bar.update, with_traversals=in_row)
+                                                progress=bar.update, with_traversals=in_row,
+                                                gnss_method=gnss_method)
     else:
         world, runs, sims = simulate_drives(world_map, sim_config, seed, traversals, n_turns,
-                                            with_traversals=in_row)
+                                            with_traversals=in_row, gnss_method=gnss_method)
     cfg = protocol.ProtocolConfig(starts=starts, trials=trials, turns=turns, odometry=odometry,
                                   scenarios=scenarios, seed=seed)
     # Starts are laid out on the simulated drives' truth (a trunk in view), not on their detections.
@@ -66,6 +69,8 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
     title = f"simulated on {map_path}, seed {seed}"
     if world_map_path is not None:
         title = f"filter on {map_path}, world simulated from {world_map_path} (no added mapping error), seed {seed}"
+    if gnss_method != "velocity" and "gnss" in odometry:
+        title += f", GNSS odometry from {gnss_method}"
     if perception is not None:
         from seetree_appliance.evaluation.rendered import render_observations
 

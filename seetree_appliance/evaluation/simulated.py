@@ -13,16 +13,21 @@ from seetree_appliance.sim.trajectory import TURN, standard_traversals, standard
 from seetree_appliance.sim.world import World
 
 
-def rundata_from_sim(sim: SimRun, name: str) -> RunData:
+def rundata_from_sim(sim: SimRun, name: str, gnss_method: str = "velocity") -> RunData:
+    """One drive's frames, truth and odometry increments. `gnss_method` "velocity" (the
+    receiver's Doppler velocity) or "fixes" (the displacement between fixes, the paper's)."""
+    if gnss_method not in odo.GNSS_METHODS:
+        raise ValueError(f"unknown GNSS odometry method {gnss_method!r}; choose from {', '.join(odo.GNSS_METHODS)}")
     f = sim.frames
     t = np.asarray(f.t_s, float)
     truth = sim.truth.sample(t)
     w, imu, g = sim.wheel, sim.imu, sim.gnss
     k = np.clip(np.searchsorted(g.t_s, t, side="right") - 1, 0, len(g.t_s) - 1)
+    vx, vy = (g.velocity_xy_mps[:, 0], g.velocity_xy_mps[:, 1]) if gnss_method == "velocity" else (None, None)
     increments = {
         "wheel": odo.wheel_increments(t, w.t_s, w.v_mps, w.yaw_rate_rps),
         "wheel_imu": odo.wheel_imu_increments(t, w.t_s, w.v_mps, imu.t_s, imu.yaw_rad),
-        "gnss": odo.gnss_increments(t, g.t_s, g.x_m, g.y_m, imu.t_s, imu.yaw_rad),
+        "gnss": odo.gnss_increments(t, g.t_s, g.x_m, g.y_m, imu.t_s, imu.yaw_rad, vx, vy),
         "visual": odo.visual_increments(t, f.vo_forward_m, imu.t_s, imu.yaw_rad),
     }
     return RunData(
@@ -38,12 +43,13 @@ def rundata_from_sim(sim: SimRun, name: str) -> RunData:
 
 def simulate_drives(orchard_map: OrchardMap, config: SimConfig | None = None, seed: int = 0,
                     traversals: int = 12, turns: int = 43, progress=None,
-                    with_traversals: bool = True) -> tuple[World, list[RunData], list[SimRun]]:
+                    with_traversals: bool = True,
+                    gnss_method: str = "velocity") -> tuple[World, list[RunData], list[SimRun]]:
     """The world behind the map and its drives: `traversals` full rows, then `turns` turns.
 
     `with_traversals=False` leaves the traversals out but keeps each turn's sensor noise the
     one it has among all `traversals + turns` drives, so a turns-only evaluation sees the same
-    drives as the full one.
+    drives as the full one. `gnss_method` as `rundata_from_sim`.
     """
     config = config or SimConfig.default()
     root = np.random.default_rng([seed, 7])
@@ -60,7 +66,7 @@ def simulate_drives(orchard_map: OrchardMap, config: SimConfig | None = None, se
     for i, (traj, r) in enumerate(trajs):
         sim = simulate_run(world, traj, config, r)
         sims.append(sim)
-        runs.append(rundata_from_sim(sim, traj.label or f"run {i}"))
+        runs.append(rundata_from_sim(sim, traj.label or f"run {i}", gnss_method))
         if progress:
             progress(1)
     return world, runs, sims

@@ -6,8 +6,12 @@ frames. Four sources, as in the paper:
 
 - `wheel`: wheel speed and wheel yaw rate;
 - `wheel_imu`: wheel speed, with the IMU's heading change replacing the wheel yaw;
-- `gnss`: the displacement between (uncorrected) GNSS fixes projected on the IMU heading,
-  keeping only the along-heading component to reject jitter, with the IMU's heading change;
+- `gnss`: the (uncorrected) receiver's motion projected on the IMU heading, keeping only the
+  along-heading component to reject jitter, with the IMU's heading change. The motion is its
+  velocity (Doppler: RMC/VTG speed and course) integrated over the step where every epoch has
+  one, else the displacement between fixes, as in the paper. The fixes carry the receiver's
+  slowly drifting offset, tenths of a metre over a minute; its velocity does not
+  (docs/localization.md, "GNSS odometry from the receiver's velocity");
 - `visual`: visual-odometry forward translation with the IMU's heading change.
 """
 
@@ -77,14 +81,55 @@ def wheel_imu_increments(frame_t, wheel_t, v_mps, imu_t, imu_yaw_rad) -> Increme
                       _imu_dheading(frame_t, imu_t, imu_yaw_rad), np.ones(len(frame_t)))
 
 
-def gnss_increments(frame_t, gnss_t, gnss_x_m, gnss_y_m, imu_t, imu_yaw_rad) -> Increments:
-    """Causal: each frame uses the latest fix at or before it (no look-ahead)."""
+GNSS_METHODS = ("velocity", "fixes")
+# The longest one epoch's velocity is carried (five 10 Hz epochs). Past it, a receiver that
+# stopped reporting moves nothing, as its repeated last fix would not.
+GNSS_VELOCITY_HOLD_S = 0.5
+
+
+def held_velocity_displacement(frame_t, gnss_t, vx_mps, vy_mps) -> tuple[np.ndarray, np.ndarray]:
+    """Map-frame displacement between consecutive frames from the receiver's velocity, each
+    epoch's velocity held until the next epoch, for at most GNSS_VELOCITY_HOLD_S (causal: no
+    epoch after a frame is used). Entry 0 is zero; before the first epoch nothing moves."""
     frame_t = np.asarray(frame_t, float)
-    k = np.clip(np.searchsorted(gnss_t, frame_t, side="right") - 1, 0, len(gnss_t) - 1)
-    px = np.asarray(gnss_x_m)[k]
-    py = np.asarray(gnss_y_m)[k]
-    dx = np.concatenate([[0.0], np.diff(px)])
-    dy = np.concatenate([[0.0], np.diff(py)])
+    gnss_t = np.asarray(gnss_t, float)
+    v = np.column_stack([np.asarray(vx_mps, float), np.asarray(vy_mps, float)])
+    # Position of the held-velocity integral at each epoch, then at each frame.
+    at_epoch = np.zeros((len(gnss_t), 2))
+    if len(gnss_t) > 1:
+        held = np.minimum(np.diff(gnss_t), GNSS_VELOCITY_HOLD_S)
+        at_epoch[1:] = np.cumsum(v[:-1] * held[:, None], axis=0)
+    k = np.searchsorted(gnss_t, frame_t, side="right") - 1
+    before = k < 0
+    kc = np.clip(k, 0, max(len(gnss_t) - 1, 0))
+    at_frame = at_epoch[kc] + v[kc] * np.minimum(frame_t - gnss_t[kc], GNSS_VELOCITY_HOLD_S)[:, None]
+    at_frame[before] = 0.0
+    d = np.diff(at_frame, axis=0, prepend=at_frame[:1])
+    return d[:, 0], d[:, 1]
+
+
+def velocity_from_speed_course(speed_mps, course_deg, convergence_rad: float = 0.0):
+    """Map-frame (vx, vy) from NMEA speed over ground and course (clockwise from true north);
+    `convergence_rad` as MapFrame.grid_convergence_rad (true north to grid north, CCW)."""
+    h = np.radians(90.0 - np.asarray(course_deg, float)) + convergence_rad
+    v = np.asarray(speed_mps, float)
+    return v * np.cos(h), v * np.sin(h)
+
+
+def gnss_increments(frame_t, gnss_t, gnss_x_m, gnss_y_m, imu_t, imu_yaw_rad,
+                    gnss_vx_mps=None, gnss_vy_mps=None) -> Increments:
+    """Causal: each frame uses the epochs at or before it (no look-ahead). With the receiver's
+    velocity (`gnss_vx_mps`, `gnss_vy_mps`, map frame, finite at every epoch) the step is its
+    held integral; without it, the displacement between the latest fixes (the paper's)."""
+    frame_t = np.asarray(frame_t, float)
+    if gnss_vx_mps is not None and gnss_vy_mps is not None:
+        dx, dy = held_velocity_displacement(frame_t, gnss_t, gnss_vx_mps, gnss_vy_mps)
+    else:
+        k = np.clip(np.searchsorted(gnss_t, frame_t, side="right") - 1, 0, len(gnss_t) - 1)
+        px = np.asarray(gnss_x_m)[k]
+        py = np.asarray(gnss_y_m)[k]
+        dx = np.concatenate([[0.0], np.diff(px)])
+        dy = np.concatenate([[0.0], np.diff(py)])
     yaw = np.unwrap(np.interp(frame_t, imu_t, np.unwrap(imu_yaw_rad)))
     # Heading over the step: the mean of the IMU yaw at its two ends.
     mid = np.concatenate([[yaw[0]], 0.5 * (yaw[1:] + yaw[:-1])])

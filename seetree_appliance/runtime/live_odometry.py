@@ -7,8 +7,11 @@ change between t0 and t1 for one of the four sources, as `odometry.increments` d
 
 - `wheel`: wheel speed and wheel yaw rate, integrated (trapezoid) over [t0, t1];
 - `wheel_imu`: wheel distance, heading change from the IMU yaw;
-- `gnss`: the displacement between the latest fixes at t0 and t1 projected on the mean IMU
-  heading (the along-heading component only, rejecting jitter), heading change from the IMU;
+- `gnss`: the receiver's motion over [t0, t1] projected on the mean IMU heading (the
+  along-heading component only, rejecting jitter), heading change from the IMU. The motion is
+  the receiver's velocity (RMC/VTG speed and course), each epoch's held until the next for at
+  most GNSS_VELOCITY_HOLD_S, where every epoch in the interval has one; else the displacement
+  between the latest fixes at t0 and t1;
 - `visual`: the visual-odometry steps of the frames in (t0, t1], heading change from the IMU.
 
 None means the source cannot give the increment (no samples covering the interval yet).
@@ -22,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from seetree_appliance.odometry.increments import ODOMETRY_SOURCES
+from seetree_appliance.odometry.increments import GNSS_VELOCITY_HOLD_S, ODOMETRY_SOURCES
 
 USES_IMU = {"wheel": False, "wheel_imu": True, "gnss": True, "visual": True}
 # The longest the IMU yaw is carried past its newest sample: three 100 Hz periods. The newest is
@@ -48,7 +51,7 @@ class LiveOdometry:
         self.history_s = history_s
         self._wheel: deque = deque()  # (t, v, w)
         self._imu: deque = deque()  # (t, unwrapped yaw)
-        self._gnss: deque = deque()  # (t, x, y)
+        self._gnss: deque = deque()  # (t, x, y, vx or None, vy or None)
         self._vo: deque = deque()  # (t, forward_m or nan)
         self._last_vo_speed = 0.0
         self._unwrap_last: float | None = None
@@ -68,8 +71,12 @@ class LiveOdometry:
         self._imu.append((t_s, unwrapped))
         self._trim(self._imu, t_s)
 
-    def add_gnss(self, t_s: float, x_m: float, y_m: float) -> None:
-        self._gnss.append((t_s, x_m, y_m))
+    def add_gnss(self, t_s: float, x_m: float, y_m: float, vx_mps: float | None = None,
+                 vy_mps: float | None = None) -> None:
+        """A fix (map metres) and, when the receiver reports one, its velocity (map frame, m/s)."""
+        if vx_mps is None or vy_mps is None or not (math.isfinite(vx_mps) and math.isfinite(vy_mps)):
+            vx_mps = vy_mps = None
+        self._gnss.append((t_s, x_m, y_m, vx_mps, vy_mps))
         self._trim(self._gnss, t_s)
 
     def add_vo(self, t_s: float, forward_m: float) -> None:
@@ -87,7 +94,7 @@ class LiveOdometry:
         return None if y is None else (y + math.pi) % (2 * math.pi) - math.pi
 
     def latest_gnss(self) -> tuple[float, float, float] | None:
-        return self._gnss[-1] if self._gnss else None
+        return self._gnss[-1][:3] if self._gnss else None
 
     def _imu_yaw(self, t_s: float) -> float | None:
         """The unwrapped yaw at `t_s`: interpolated; past the newest sample, extrapolated at the
@@ -139,14 +146,33 @@ class LiveOdometry:
         dt = np.diff(grid)
         return float(np.sum(0.5 * (vv[1:] + vv[:-1]) * dt)), float(np.sum(0.5 * (ww[1:] + ww[:-1]) * dt))
 
-    def _gnss_at(self, t_s: float) -> tuple[float, float] | None:
+    def _gnss_index(self, t_s: float) -> int | None:
+        """Index of the newest fix at or before t_s (causal, as the recorded version)."""
         last = None
-        for s in self._gnss:  # newest fix at or before t_s (causal, as the recorded version)
+        for i, s in enumerate(self._gnss):
             if s[0] <= t_s:
-                last = s
+                last = i
             else:
                 break
-        return None if last is None else (last[1], last[2])
+        return last
+
+    def _gnss_displacement(self, t0: float, t1: float) -> tuple[float, float] | None:
+        """Map-frame motion over [t0, t1]: the held velocity's integral where every epoch from the
+        one at t0 to the one at t1 has a velocity (as odometry.increments), else the fixes'."""
+        a, b = self._gnss_index(t0), self._gnss_index(t1)
+        if a is None or b is None:
+            return None
+        epochs = [self._gnss[i] for i in range(a, b + 1)]
+        if all(e[3] is not None for e in epochs):
+            dx = dy = 0.0
+            for j, e in enumerate(epochs):
+                end = epochs[j + 1][0] if j + 1 < len(epochs) else t1
+                lo, hi = max(e[0], t0), min(end, e[0] + GNSS_VELOCITY_HOLD_S, t1)
+                if hi > lo:
+                    dx += e[3] * (hi - lo)
+                    dy += e[4] * (hi - lo)
+            return dx, dy
+        return epochs[-1][1] - epochs[0][1], epochs[-1][2] - epochs[0][2]
 
     def increment(self, source: str, t0: float, t1: float) -> Increment | None:
         if source not in ODOMETRY_SOURCES:
@@ -165,11 +191,11 @@ class LiveOdometry:
         if dh is None:
             return None
         if source == "gnss":
-            a, b = self._gnss_at(t0), self._gnss_at(t1)
-            if a is None or b is None:
+            d = self._gnss_displacement(t0, t1)
+            if d is None:
                 return None
             mid = 0.5 * (self._imu_yaw(t0) + self._imu_yaw(t1))
-            return Increment((b[0] - a[0]) * math.cos(mid) + (b[1] - a[1]) * math.sin(mid), dh)
+            return Increment(d[0] * math.cos(mid) + d[1] * math.sin(mid), dh)
         steps = [f for t, f in self._vo if t0 < t <= t1]
         if not steps:
             return None

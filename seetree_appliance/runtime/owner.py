@@ -59,6 +59,7 @@ import numpy as np
 
 from seetree_appliance.localization.filter import ParticleFilter
 from seetree_appliance.localization.params import DEFAULT_MOTION_NOISE, StartArea
+from seetree_appliance.odometry.increments import velocity_from_speed_course
 from seetree_appliance.orchard.model import OrchardMap
 from seetree_appliance.runtime.events import FilterEvent
 from seetree_appliance.runtime.live_odometry import USES_IMU, Increment, LiveOdometry
@@ -183,6 +184,7 @@ class FilterOwner:
         self._last_frame_number = -1
         self.paused = False  # the display's "stop": frames are not stepped until "resume"
         self._last_speed_mps = 0.0
+        self._gnss_convergence_rad: float | None = None  # the map grid's at the first fix with a velocity
         self._bridging: str | None = None
         self.imu = ImuWatch()
         # the source each step's increment came from, when it changed: (frame time, source, why)
@@ -341,7 +343,14 @@ class FilterOwner:
                 if s.lat_deg is None or s.lon_deg is None or s.fix_quality == 0:
                     continue
                 x, y = self.map.frame.to_xy(s.lon_deg, s.lat_deg)
-                self.odometry.add_gnss(s.receipt_s, float(x), float(y))
+                vx = vy = None
+                if s.speed_mps is not None and s.course_deg is not None:
+                    if self._gnss_convergence_rad is None:  # one value serves a whole block (< 1e-4 rad/km)
+                        self._gnss_convergence_rad = self.map.frame.grid_convergence_rad(float(s.lon_deg),
+                                                                                         float(s.lat_deg))
+                    vx, vy = velocity_from_speed_course(s.speed_mps, s.course_deg, self._gnss_convergence_rad)
+                self.odometry.add_gnss(s.receipt_s, float(x), float(y),
+                                       None if vx is None else float(vx), None if vy is None else float(vy))
                 self.last_gnss = s
                 if self.first_fix is None:
                     self.first_fix = s

@@ -89,6 +89,14 @@ class GnssConfig:
     offset_sd_m: float = _f(0.4, "stationary SD per axis of the slowly drifting position offset (m)", 0.0, 20.0)
     offset_correlation_time_s: float = _f(120.0, "time constant of the mean-reverting offset (s)", 1.0, 1.0e5)
     noise_sd_m: float = _f(0.02, "SD per axis of white noise on each fix (m)", 0.0, 5.0)
+    # The receiver's own velocity (Doppler; RMC/VTG speed and course) does not carry the position
+    # offset above: code multipath and the slow atmospheric delays hardly change the carrier's rate.
+    velocity_noise_sd_mps: float = _f(0.05, "SD per axis of white noise on each epoch's velocity "
+                                      "(m/s; the ZED-F9P datasheet's velocity accuracy)", 0.0, 5.0)
+    velocity_bias_sd_mps: float = _f(0.005, "stationary SD per axis of the slowly varying velocity "
+                                     "error (m/s; an assumption: docs/simulator.md)", 0.0, 5.0)
+    velocity_bias_correlation_time_s: float = _f(60.0, "time constant of the slowly varying velocity "
+                                                 "error (s)", 0.1, 1.0e5)
     antenna_x_m: float = _f(0.0, "antenna position on the vehicle, forward of the vehicle origin (m)", -5.0, 5.0)
     antenna_y_m: float = _f(0.0, "antenna position on the vehicle, left of the vehicle origin (m)", -5.0, 5.0)
     hdop: float = _f(0.9, "reported horizontal dilution of precision", 0.1, 50.0)

@@ -18,9 +18,9 @@ of sim/config.py GnssConfig, already converted from the map's metric frame to WG
 map frame). Sentences, in the receiver's order: RMC, VTG, GGA, GLL, GST, ZDA, each at its
 CFG_MSGOUT_NMEA_ID_*_<interface> rate (default GGA, RMC, VTG, GST every epoch; talker GN).
 Latitude/longitude carry 7 decimals of minutes (CFG_NMEA_HIGHPREC on, as `seetree flash
-gnss` sets it; 5 decimals when a host turns it off). Speed and course are the trajectory's
-truth (speed over ground; course clockwise from true north, with the map grid's convergence
-removed numerically). Altitude, satellites and HDOP are constants. Without a run the device
+gnss` sets it; 5 decimals when a host turns it off). Speed and course are the receiver's
+simulated (Doppler) velocity, `run.gnss.velocity_xy_mps` (speed over ground; course clockwise
+from true north, with the map grid's convergence removed numerically). Altitude, satellites and HDOP are constants. Without a run the device
 reports "no fix" epochs forever (quality 0, RMC status V), like a receiver indoors.
 
 Input. UBX frames written by the host are decoded with pyubx2 (UBXReader.parse, checksum
@@ -178,25 +178,26 @@ def epochs_from_run(run, *, start_s: float = 0.0, end_s: float | None = None, al
                     start_utc: _dt.datetime = DEFAULT_START_UTC) -> tuple[np.ndarray, list[SimEpoch]]:
     """(fix times in integer ms, one SimEpoch per simulated fix within [start_s, end_s]).
 
-    run.gnss holds the fixes (map-frame metres and their WGS84 lon/lat through the map frame);
-    run.truth gives speed and heading; the heading (CCW from grid east) becomes a course
+    run.gnss holds the fixes (map-frame metres and their WGS84 lon/lat through the map frame)
+    and the receiver's velocity (map frame); its direction (CCW from grid east) becomes a course
     (clockwise from true north) by measuring the grid azimuth of true north at each fix.
     """
     g, frame, cfg = run.gnss, run.world.frame, run.config.gnss
     keep = (g.t_s >= start_s - 1e-9) & ((g.t_s <= end_s + 1e-9) if end_s is not None else True)
     idx = np.flatnonzero(keep)
     t = g.t_s[idx]
-    truth = run.truth.sample(t)
+    vel = g.velocity_xy_mps[idx]
+    speed = np.hypot(vel[:, 0], vel[:, 1])
     lon, lat = g.lon_deg[idx], g.lat_deg[idx]
     x0, y0 = frame.to_xy(lon, lat)
     x1, y1 = frame.to_xy(lon, lat + 1e-5)
     north_grid_az = np.degrees(np.arctan2(np.asarray(x1) - x0, np.asarray(y1) - y0))  # CW from grid north
-    course = (90.0 - np.degrees(truth["heading_rad"]) - north_grid_az) % 360.0
+    course = (90.0 - np.degrees(np.arctan2(vel[:, 1], vel[:, 0])) - north_grid_az) % 360.0
     sd = math.hypot(cfg.offset_sd_m, cfg.noise_sd_m)
     t_ms = np.round(t * 1000.0).astype(np.int64)
     epochs = [SimEpoch(int(t_ms[i]), int(idx[i]), start_utc + _dt.timedelta(milliseconds=int(t_ms[i])),
                        float(lat[i]), float(lon[i]), int(g.fix_quality[idx[i]]), int(g.satellites[idx[i]]),
-                       float(g.hdop[idx[i]]), altitude_m, float(abs(truth["v_mps"][i])), float(course[i]),
+                       float(g.hdop[idx[i]]), altitude_m, float(speed[i]), float(course[i]),
                        sd, sd)
               for i in range(idx.size)]
     return t_ms, epochs

@@ -100,6 +100,8 @@ class GnssFixes:
     satellites: np.ndarray          # int16
     offset_xy_m: np.ndarray         # (n, 2) slow offset component of the error (truth)
     antenna_xy_m: np.ndarray        # (n, 2) true antenna position (truth)
+    velocity_xy_mps: np.ndarray     # (n, 2) the receiver's (Doppler) velocity, map frame
+    antenna_velocity_xy_mps: np.ndarray  # (n, 2) true antenna velocity (truth)
 
 
 def ou_process(t_s: np.ndarray, sd: float, tau_s: float, rng: np.random.Generator, dims: int = 2) -> np.ndarray:
@@ -131,10 +133,20 @@ def simulate_gnss(traj: Trajectory, world: World, cfg: GnssConfig, rng: np.rando
     offset = ou_process(t, cfg.offset_sd_m, cfg.offset_correlation_time_s, rng)
     xy = ant + offset + rng.normal(0.0, cfg.noise_sd_m, ant.shape)
     lon, lat = world.frame.to_lonlat(xy[:, 0], xy[:, 1])
+    # The antenna's velocity: the vehicle's, plus the yaw rate's sweep of the antenna lever arm.
+    v, w = truth["v_mps"], truth["yaw_rate_rps"]
+    lever_x = c * cfg.antenna_x_m - s * cfg.antenna_y_m
+    lever_y = s * cfg.antenna_x_m + c * cfg.antenna_y_m
+    ant_v = np.column_stack([v * c - w * lever_y, v * s + w * lever_x])
+    # Its own child stream, so the position errors above stay what they were before velocity existed.
+    r_vel = rng.spawn(1)[0]
+    vel = (ant_v + ou_process(t, cfg.velocity_bias_sd_mps, cfg.velocity_bias_correlation_time_s, r_vel)
+           + r_vel.normal(0.0, cfg.velocity_noise_sd_mps, ant_v.shape))
     n = t.size
     return _freeze(GnssFixes(t, xy[:, 0].copy(), xy[:, 1].copy(), np.atleast_1d(lon).astype(float),
                              np.atleast_1d(lat).astype(float), np.ones(n, np.int8),
-                             np.full(n, cfg.hdop), np.full(n, cfg.satellites, np.int16), offset, ant))
+                             np.full(n, cfg.hdop), np.full(n, cfg.satellites, np.int16), offset, ant,
+                             vel, ant_v))
 
 
 def camera_poses(traj: Trajectory, t_s: np.ndarray, cam: CameraConfig) -> dict[str, np.ndarray]:
