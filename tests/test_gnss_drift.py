@@ -78,9 +78,9 @@ def test_spline_smoothing_on_known_data():
 
 
 # -- hand-made recordings ----------------------------------------------------------------------------
-def _fix(t, xy, quality, receiver):
+def _fix(t, xy, quality, receiver, speed_mps=None, course_deg=None):
     lon, lat = FRAME.to_lonlat(xy[0], xy[1])
-    return GnssFix(t, None, float(lat), float(lon), None, quality, 20, 0.7, None, None, receiver=receiver)
+    return GnssFix(t, None, float(lat), float(lon), None, quality, 20, 0.7, speed_mps, course_deg, receiver=receiver)
 
 
 def _heading(t, h):
@@ -88,20 +88,25 @@ def _heading(t, h):
 
 
 def _straight_drive(offset_vehicle=(0.0, 0.0), heading=HEADING_RAD, duration_s=60.0, receivers=("rtk", "gnss"),
-                    rtk_quality=4, imu=True):
+                    rtk_quality=4, imu=True, offset_rate_mps=0.0, velocity=False):
     """Samples of a vehicle driving straight at 0.4 m/s with a constant uncorrected offset
-    (axial, transverse), exact numbers (no noise)."""
+    (axial, transverse), exact numbers (no noise). `offset_rate_mps` makes the offset grow along
+    the heading; `velocity` gives the uncorrected fixes the true speed and course."""
     c, s = math.cos(heading), math.sin(heading)
     rot = lambda v: (c * v[0] - s * v[1], s * v[0] + c * v[1])
+    conv = FRAME.grid_convergence_rad(-119.68, 46.28)
+    course = (90.0 - math.degrees(heading - conv)) % 360.0 if velocity else None
     items = []
     for k in range(int(duration_s * 10) + 1):
         t = 100.0 + 0.1 * k
         ref = (5.0 + 0.4 * 0.1 * k * c, 7.0 + 0.4 * 0.1 * k * s)
         for name, arm, q, extra, dt in ((receivers[0], LEVER_RTK, rtk_quality, (0.0, 0.0), 0.03),
-                                        (receivers[1], LEVER_GNSS, 1, offset_vehicle, 0.0)):
+                                        (receivers[1], LEVER_GNSS, 1, (offset_vehicle[0] + offset_rate_mps * 0.1 * k,
+                                                                       offset_vehicle[1]), 0.0)):
             tt = t + dt
             p = rot((arm[0] + extra[0], arm[1] + extra[1]))
-            items.append(_fix(tt, (ref[0] + 0.4 * dt * c + p[0], ref[1] + 0.4 * dt * s + p[1]), q, name))
+            v = (0.4, course) if (velocity and q == 1) else (None, None)
+            items.append(_fix(tt, (ref[0] + 0.4 * dt * c + p[0], ref[1] + 0.4 * dt * s + p[1]), q, name, *v))
         if imu and k % 5 == 0:
             items.append(_heading(t, heading))
     return sorted(items, key=lambda x: x.receipt_s)
@@ -136,6 +141,25 @@ def test_zero_drift_gives_zero_offset_and_a_known_offset_comes_back(tmp_path):
     # the wrong lever arm (options override the metadata) shows up as an offset of that size
     report = analyse_recording(rec, DriftSettings(uncorrected_antenna_xy_m=(0.20, 0.15)))
     np.testing.assert_allclose(report.runs[0].transverse_m, -0.30, atol=1e-6)
+
+
+def test_gnss_odometry_drift_both_ways_against_the_rtk_track(tmp_path, capsys):
+    # The fixes walk forward at 1 cm/s (a drifting offset); the receiver's velocity is the truth.
+    rec = _record(tmp_path / "walk", _straight_drive(offset_rate_mps=0.01, velocity=True))
+    od = analyse_recording(rec, DriftSettings()).drive["odometry_drift"]
+    assert set(od) == {"10", "30", "60"}
+    for key, horizon_s in (("10", 10.0), ("30", 30.0)):
+        fixes, vel = od[key]["fixes"], od[key]["velocity"]
+        assert fixes["median_abs_m"] == pytest.approx(0.01 * horizon_s, abs=1e-4)
+        assert vel["median_abs_m"] < 1e-3 and vel["p95_abs_m"] < 1e-3  # NMEA's rounding at most
+        assert fixes["windows"] == vel["windows"] == int(60.0 - horizon_s) + 1
+    assert od["60"]["fixes"]["windows"] == 1  # one 60 s window fits a 60 s run
+    # Without speed and course in the fixes there is no velocity to judge, and the report says so.
+    rec = _record(tmp_path / "no_velocity", _straight_drive(offset_rate_mps=0.01))
+    od = analyse_recording(rec, DriftSettings()).drive["odometry_drift"]
+    assert od["10"]["velocity"] == {"windows": 0, "median_abs_m": None, "p95_abs_m": None}
+    assert main(["gnss-drift", "--recording", str(rec)]) == 0
+    assert "velocity - (no speed/course in the fixes)" in capsys.readouterr().out
 
 
 def test_a_recording_of_two_sessions_needs_one_chosen(tmp_path):
@@ -240,6 +264,18 @@ def test_drift_rate_recovered_within_10_percent(drive, tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "png").iterdir()) == ["gnss-drift-boxplots.png", "gnss-drift-offset.png",
                                                                    "gnss-drift-rate.png"]
     assert all((tmp_path / "png" / n).stat().st_size > 10_000 for n in ("gnss-drift-offset.png",))
+
+
+def test_the_simulated_receivers_velocity_odometry_drifts_as_its_model_says(drive):
+    truth = json.loads((drive / TRUTH_FILE).read_text())
+    od = analyse_recording(drive).drive["odometry_drift"]["10"]
+    # 10 s of 10 Hz velocity: white noise sums to sd * 0.1 s * sqrt(100), the slow error to sd * 10 s
+    along_sd_m = math.hypot(truth["velocity_noise_sd_mps"] * 0.1 * 10.0, truth["velocity_bias_sd_mps"] * 10.0)
+    expected_median_m = 0.6745 * along_sd_m  # the median |x| of a normal variable
+    assert od["velocity"]["windows"] == od["fixes"]["windows"] > 100
+    assert od["velocity"]["median_abs_m"] == pytest.approx(expected_median_m, rel=0.35)
+    # the fixes' random-walk offset moves more in 10 s (0.16 m SD per axis) than the velocity errs
+    assert od["fixes"]["median_abs_m"] > 1.5 * od["velocity"]["median_abs_m"]
 
 
 def test_configured_linear_drift_recovered_without_the_random_walk(tmp_path):

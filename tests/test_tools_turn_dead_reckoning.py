@@ -56,6 +56,8 @@ def test_bad_arguments_are_refused_before_any_simulation():
         main(["--odometry", "wheels"])
     with pytest.raises(SystemExit, match="--back-m 'ten'"):
         main(["--back-m", "ten"])
+    with pytest.raises(SystemExit, match="--gnss-odometry 'doppler'"):
+        main(["--gnss-odometry", "doppler"])
 
 
 def test_a_heading_rate_bias_grows_faster_than_the_stretch():

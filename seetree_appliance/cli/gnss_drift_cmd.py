@@ -179,6 +179,17 @@ def _analyse(args) -> int:
     print(f"drive: {dr['runs']} runs, {dr['duration_s'] / 60:.1f} min; drift common to all runs (pooled "
           f"least-squares slope) {dr['pooled_drift_rate_m_per_min']:.3f} m/min; mean of the runs' drift "
           f"{dr['mean_run_drift_rate_m_per_min']:.3f} m/min")
+    od = dr.get("odometry_drift") or {}
+    if od:
+        parts = []
+        for h in od.values():
+            f, v = h["fixes"], h["velocity"]
+            vel = (f"velocity {v['median_abs_m']:.3f}/{v['p95_abs_m']:.3f} m" if v["windows"]
+                   else "velocity - (no speed/course in the fixes)")
+            parts.append(f"{h['horizon_s']:g} s: fixes {_fmt(f['median_abs_m'], '.3f')}/{_fmt(f['p95_abs_m'], '.3f')} m, "
+                         f"{vel} ({f['windows']} windows)")
+        print("GNSS odometry drift along the heading against the RTK track, |error| median/95th percentile: "
+              + "; ".join(parts))
     if d["left_out"]:
         why: dict[str, int] = {}
         for x in d["left_out"]:

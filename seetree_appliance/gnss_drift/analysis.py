@@ -151,6 +151,9 @@ class Streams:
     antennas_source: str
     metadata: dict[str, str]
     counts: dict[str, Any] = field(default_factory=dict)
+    # the uncorrected receiver's velocity (map frame, from its speed and course) at each of its
+    # fixes; NaN where a fix has none
+    uncorrected_velocity_xy_mps: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
 
 def _antennas_from_metadata(meta: dict[str, str], where: str) -> dict[str, tuple[float, float]]:
@@ -265,6 +268,7 @@ def load_streams(path: str | Path, settings: DriftSettings) -> Streams:
 
     tc, xc, dup_c = convert([f for f in fixes[corrected] if f.fix_quality in quals])
     tu, xu, dup_u = convert(fixes[uncorrected])
+    vu = _velocities(fixes[uncorrected], frame)
     ti_a, hi_a, dup_i = _unique_sorted(np.array(ti, float), np.array(hi, float)[:, None])
     counts = {"gnss_messages": n_gnss, "fixes_without_position": n_no_position,
               "corrected_fixes": int(tc.size),
@@ -272,8 +276,24 @@ def load_streams(path: str | Path, settings: DriftSettings) -> Streams:
               "uncorrected_fixes": int(tu.size), "imu_headings": int(ti_a.size),
               "duplicate_stamps_dropped": dup_c + dup_u + dup_i,
               "other_receivers": [r for r in names if r not in (corrected, uncorrected)]}
+    counts["uncorrected_fixes_with_velocity"] = int(np.isfinite(vu[:, 0]).sum())
     return Streams(str(path), corrected, uncorrected, tc, xc, tu, xu, ti_a, np.unwrap(hi_a[:, 0]), frame,
-                   frame_source, {corrected: tuple(lc), uncorrected: tuple(lu)}, source, meta, counts)
+                   frame_source, {corrected: tuple(lc), uncorrected: tuple(lu)}, source, meta, counts,
+                   uncorrected_velocity_xy_mps=vu)
+
+
+def _velocities(rows: list, frame: MapFrame) -> np.ndarray:
+    """(n, 2) map-frame velocities of fixes from their speed and course, in the order (and with
+    the duplicate stamps dropped) of `_unique_sorted`; NaN where speed or course is missing."""
+    from seetree_appliance.odometry.increments import velocity_from_speed_course
+
+    t = np.array([f.receipt_s for f in rows], float)
+    speed = np.array([np.nan if f.speed_mps is None else f.speed_mps for f in rows], float)
+    course = np.array([np.nan if f.course_deg is None else f.course_deg for f in rows], float)
+    conv = frame.grid_convergence_rad(float(rows[0].lon_deg), float(rows[0].lat_deg)) if rows else 0.0
+    vx, vy = velocity_from_speed_course(speed, course, conv)
+    _, v, _ = _unique_sorted(t, np.column_stack([vx, vy]))
+    return v
 
 
 def _frame(settings: DriftSettings, meta: dict[str, str], corrected_fixes: list, load_any) -> tuple[MapFrame, str]:

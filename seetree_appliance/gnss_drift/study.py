@@ -42,6 +42,7 @@ class Run:
     transverse_m: np.ndarray
     euclidean_m: np.ndarray
     truth: dict[str, Any] | None = None
+    expected_xy_m: np.ndarray | None = None  # (n, 2) where the uncorrected antenna truly was (from the RTK fixes)
 
     @property
     def duration_s(self) -> float:
@@ -169,7 +170,58 @@ def measure_run(s: Streams, settings: DriftSettings, index: int, t: np.ndarray) 
     heading = np.interp(t, s.ti_s, s.heading_rad)
     exp = expected_position(pc, heading, s.antennas_xy_m[s.corrected], s.antennas_xy_m[s.uncorrected])
     ax, tr, eu = vehicle_offsets(pu, exp, heading)
-    return Run(index, t, heading, pu - exp, ax, tr, eu)
+    return Run(index, t, heading, pu - exp, ax, tr, eu, expected_xy_m=exp)
+
+
+ODOMETRY_HORIZONS_S = (10.0, 30.0, 60.0)
+
+
+def odometry_drift(s: Streams, runs: list[Run], horizons_s=ODOMETRY_HORIZONS_S, step_s: float = 1.0,
+                   match_s: float = 0.15) -> dict[str, Any]:
+    """How far GNSS odometry drifts along the heading over `horizons_s`, both ways the filter can
+    take it (odometry/increments.py): the displacement between the uncorrected fixes, and their
+    velocity (speed and course) held between fixes. The truth is the RTK track's displacement
+    (`Run.expected_xy_m`). Windows start every `step_s` within a run and end at the fix nearest
+    start + horizon (within `match_s`). |error| medians and 95th percentiles, pooled over runs."""
+    from seetree_appliance.odometry.increments import GNSS_VELOCITY_HOLD_S
+
+    out: dict[str, Any] = {}
+    for h_s in horizons_s:
+        e_fix, e_vel = [], []
+        for run in runs:
+            t = run.t_s
+            idx = np.searchsorted(s.tu_s, t)
+            raw = s.uncorrected_xy_m[idx]
+            vel = s.uncorrected_velocity_xy_mps[idx] if s.uncorrected_velocity_xy_mps.size else np.full_like(raw, np.nan)
+            held = np.minimum(np.diff(t), GNSS_VELOCITY_HOLD_S)[:, None] * vel[:-1]
+            cum = np.vstack([np.zeros((1, 2)), np.cumsum(held, axis=0)])  # NaN from the first fix without one
+            next_start = t[0]
+            for i in range(t.size):
+                if t[i] < next_start:
+                    continue
+                j = int(np.searchsorted(t, t[i] + h_s))
+                j = min(j, t.size - 1)
+                if j > 0 and abs(t[j - 1] - t[i] - h_s) < abs(t[j] - t[i] - h_s):
+                    j -= 1
+                if j <= i or abs(t[j] - t[i] - h_s) > match_s:
+                    break  # the run is too short for the rest of its windows
+                next_start = t[i] + step_s
+                mid = 0.5 * (run.heading_rad[i] + run.heading_rad[j])
+                along = np.array([np.cos(mid), np.sin(mid)])
+                true_d = run.expected_xy_m[j] - run.expected_xy_m[i]
+                e_fix.append(float(((raw[j] - raw[i]) - true_d) @ along))
+                ev = float(((cum[j] - cum[i]) - true_d) @ along)
+                if np.isfinite(ev):
+                    e_vel.append(ev)
+
+        def stats(e):
+            if not e:
+                return {"windows": 0, "median_abs_m": None, "p95_abs_m": None}
+            a = np.abs(np.asarray(e))
+            return {"windows": len(e), "median_abs_m": round(float(np.median(a)), 4),
+                    "p95_abs_m": round(float(np.percentile(a, 95)), 4)}
+        out[f"{h_s:g}"] = {"horizon_s": h_s, "fixes": stats(e_fix), "velocity": stats(e_vel)}
+    return out
 
 
 def load_truth(path: str | Path) -> dict[str, Any] | None:
@@ -263,7 +315,8 @@ def analyse_recording(path: str | Path, settings: DriftSettings | None = None,
                     "pooled_drift_velocity_map_mps": [round(float(x), 6) for x in pooled],
                     "pooled_drift_rate_mps": round(rate, 6), "pooled_drift_rate_m_per_min": round(rate * 60, 4),
                     "mean_run_drift_rate_m_per_min": round(float(np.mean([x["drift_rate_m_per_min"]
-                                                                          for x in summaries])), 4)}
+                                                                          for x in summaries])), 4),
+                    "odometry_drift": odometry_drift(s, runs)}
     if truth is not None:
         report.truth = _drive_truth(truth, runs, pooled)
     return report

@@ -19,6 +19,12 @@ separate recordings). It carries:
   starting from zero at each run's start, so that the offset has a known drift rate;
 - the IMU (sim/config.py [imu]: per-run bias, random walk, white noise) at `imu_rate_hz`.
 
+The uncorrected receiver also reports speed and course: its antenna's true velocity plus the
+simulator's velocity error ([gnss] `velocity_bias_sd_mps` over `velocity_bias_correlation_time_s`,
+one process through the whole drive, plus white `velocity_noise_sd_mps`), from a stream of its
+own, so the positions are what they were before velocity existed. The linear drift is a
+position error only: it does not enter the velocity.
+
 Lever arms are in the vehicle frame (x forward, y left of the vehicle reference point).
 No camera frames are rendered. The samples are the drivers' sample types (sensors/samples.py)
 stamped on a simulated receipt clock; the truth dict holds the uncorrected receiver's true
@@ -130,7 +136,8 @@ def simulate_samples(orchard_map: OrchardMap, drive: TwoReceiverDrive, sim_confi
     drive.check()
     cfg = sim_config or SimConfig.default()
     rng = np.random.default_rng(drive.seed)
-    r_world, r_traj, r_imu, r_walk, r_noise, r_rtk = rng.spawn(6)
+    # a seventh child for the velocity: the first six (and so the positions) are unchanged by it
+    r_world, r_traj, r_imu, r_walk, r_noise, r_rtk, r_velocity = rng.spawn(7)
     world = World.from_map(orchard_map, cfg, r_world)
     try:
         trajs = standard_traversals(world, drive.runs, r_traj)
@@ -155,6 +162,10 @@ def simulate_samples(orchard_map: OrchardMap, drive: TwoReceiverDrive, sim_confi
     walk = ou_process(t_all, walk_sd, walk_tau, r_walk) if walk_sd > 0 else np.zeros((t_all.size, 2))
     since_start = t_all - np.concatenate([np.full(x.size, s) for x, s in zip(tu_runs, starts)])
     offset_all = walk + since_start[:, None] * np.array(drive.drift_velocity_mps)[None, :]
+    velocity_error_all = (ou_process(t_all, gcfg.velocity_bias_sd_mps, gcfg.velocity_bias_correlation_time_s,
+                                     r_velocity)
+                          + r_velocity.normal(0.0, gcfg.velocity_noise_sd_mps, (t_all.size, 2)))
+    convergence_rad = None
 
     samples: list = []
     truth_t, truth_xy, truth_heading, runs = [], [], [], []
@@ -168,8 +179,13 @@ def simulate_samples(orchard_map: OrchardMap, drive: TwoReceiverDrive, sim_confi
         tr = traj.sample(tu_k - s0)
         offset = offset_all[np.searchsorted(t_all, tu_k)]
         xy = _antenna(tr, drive.uncorrected_antenna_xy_m) + offset + r_noise.normal(0.0, gcfg.noise_sd_m, offset.shape)
+        velocity = (_antenna_velocity(tr, drive.uncorrected_antenna_xy_m)
+                    + velocity_error_all[np.searchsorted(t_all, tu_k)])
+        if convergence_rad is None:
+            lon0, lat0 = orchard_map.frame.to_lonlat(xy[0, 0], xy[0, 1])
+            convergence_rad = orchard_map.frame.grid_convergence_rad(float(lon0), float(lat0))
         samples += _fixes(orchard_map, tu_k, xy, 1, int(gcfg.satellites), float(gcfg.hdop), None,
-                          drive.uncorrected_receiver)
+                          drive.uncorrected_receiver, velocity, convergence_rad)
         # RTK receiver
         tc_k = _grid(s0, s0 + traj.duration_s, gcfg.rate_hz, drive.rtk_phase_s)
         trc = traj.sample(tc_k - s0)
@@ -195,6 +211,8 @@ def simulate_samples(orchard_map: OrchardMap, drive: TwoReceiverDrive, sim_confi
         "drift_direction_deg": drive.drift_direction_deg,
         "drift_velocity_map_mps": list(drive.drift_velocity_mps),
         "walk_sd_m": walk_sd, "walk_tau_s": walk_tau, "noise_sd_m": gcfg.noise_sd_m,
+        "velocity_noise_sd_mps": gcfg.velocity_noise_sd_mps, "velocity_bias_sd_mps": gcfg.velocity_bias_sd_mps,
+        "velocity_bias_correlation_time_s": gcfg.velocity_bias_correlation_time_s,
         "rtk_noise_sd_m": drive.rtk_noise_sd_m,
         "receivers": {"corrected": drive.rtk_receiver, "uncorrected": drive.uncorrected_receiver},
         "antennas_xy_m": {drive.rtk_receiver: list(drive.rtk_antenna_xy_m),
@@ -210,10 +228,25 @@ def simulate_samples(orchard_map: OrchardMap, drive: TwoReceiverDrive, sim_confi
     return samples, truth
 
 
+def _antenna_velocity(truth: dict, lever_xy: tuple[float, float]) -> np.ndarray:
+    """The antenna's map-frame velocity: the vehicle's plus the yaw rate's sweep of the lever arm."""
+    c, s = np.cos(truth["heading_rad"]), np.sin(truth["heading_rad"])
+    lx, ly = lever_xy
+    v, w = truth["v_mps"], truth["yaw_rate_rps"]
+    return np.column_stack([v * c - w * (s * lx + c * ly), v * s + w * (c * lx - s * ly)])
+
+
 def _fixes(orchard_map: OrchardMap, t_s: np.ndarray, xy: np.ndarray, quality: int, satellites: int, hdop: float,
-           sd_m: float | None, receiver: str) -> list[GnssFix]:
+           sd_m: float | None, receiver: str, velocity_xy_mps: np.ndarray | None = None,
+           convergence_rad: float = 0.0) -> list[GnssFix]:
     lon, lat = orchard_map.frame.to_lonlat(xy[:, 0], xy[:, 1])
     sod = _seconds_of_day(t_s)
+    n = len(t_s)
+    speed, course = [None] * n, [None] * n
+    if velocity_xy_mps is not None:  # as RMC reports them: speed over ground, course clockwise from true north
+        speed = [round(float(v), 4) for v in np.hypot(velocity_xy_mps[:, 0], velocity_xy_mps[:, 1])]
+        course = [round(float(c), 2) for c in (90.0 - np.degrees(np.arctan2(velocity_xy_mps[:, 1], velocity_xy_mps[:, 0])
+                                                                  - convergence_rad)) % 360.0]
     return [GnssFix(RECEIPT_T0_S + float(t) + GNSS_LATENCY_S, round(float(d), 3), float(la), float(lo), None,
-                    quality, satellites, hdop, None, None, sd_m, sd_m, START_DATE_UTC, receiver)
-            for t, d, la, lo in zip(t_s, sod, np.atleast_1d(lat), np.atleast_1d(lon))]
+                    quality, satellites, hdop, sp, co, sd_m, sd_m, START_DATE_UTC, receiver)
+            for t, d, la, lo, sp, co in zip(t_s, sod, np.atleast_1d(lat), np.atleast_1d(lon), speed, course)]
