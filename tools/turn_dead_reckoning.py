@@ -102,12 +102,23 @@ def main(argv: list[str] | None = None) -> int:
     head = "  ".join(f"{s} {b:g} m" for b in backs for s in sources)
     print(f"{ev.title}: dead-reckoning error at the end of each turn (m); detections over the stretch")
     print(f"{'turn':52s}  {head}  " + "  ".join(f"trunks {b:g} m" for b in backs))
+    table = []
     for run in ev.runs:
-        errs = "  ".join(f"{dead_reckoning_error_m(run, s, b):{len(s) + len(f'{b:g}') + 3}.2f}"
-                         for b in backs for s in sources)
+        row = [dead_reckoning_error_m(run, s, b) for b in backs for s in sources]
+        table.append(row)
+        errs = "  ".join(f"{e:{len(s) + len(f'{b:g}') + 3}.2f}" for e, (b, s) in zip(row, _columns(backs, sources)))
         seen = "  ".join(f"{detections_over_last_m(run, b):{len(f'{b:g}') + 9}d}" for b in backs)
         print(f"{run.name:52s}  {errs}  {seen}")
+    if table:
+        for label, q in (("median over the turns", 50), ("90th percentile", 90), ("largest", 100)):
+            vals = np.percentile(np.asarray(table), q, axis=0)
+            print(f"{label:52s}  " + "  ".join(f"{v:{len(s) + len(f'{b:g}') + 3}.2f}"
+                                                 for v, (b, s) in zip(vals, _columns(backs, sources))))
     return 0
+
+
+def _columns(backs, sources):
+    return [(b, s) for b in backs for s in sources]
 
 
 if __name__ == "__main__":
