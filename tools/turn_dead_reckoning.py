@@ -64,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--odometry", default="wheel_imu,gnss")
     ap.add_argument("--back-m", default="10,20", help="stretches before the end, metres (comma-separated)")
     ap.add_argument("--gnss-odometry", default="velocity",
-                    help="velocity, fixes or velocity,fixes: the GNSS odometry's motion (as seetree eval)")
+                    help="velocity, fixes, blend, or a comma-separated list: the GNSS odometry's motion "
+                         "(as seetree eval)")
     args = ap.parse_args(argv)
     from seetree_appliance.evaluation import ODOMETRY_ORDER, setup
     from seetree_appliance.odometry.increments import GNSS_METHODS
@@ -87,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     ev = setup.simulated(args.map, args.seed, 40, 20, 43, 12, sources, ("turns",), world_map_path=args.world_map,
                          gnss_method=methods[0])
     if "gnss" in sources:  # one column per GNSS method: "gnss" (velocity) and "gnss_fixes"
-        named = {m: ("gnss" if m == "velocity" else "gnss_fixes") for m in methods}
+        named = {m: ("gnss" if m == "velocity" else f"gnss_{m}") for m in methods}
         others = {m: setup.simulated(args.map, args.seed, 40, 20, 43, 12, sources, ("turns",),
                                      world_map_path=args.world_map, gnss_method=m) for m in methods[1:]}
         for i, run in enumerate(ev.runs):

@@ -15,7 +15,8 @@ from seetree_appliance.sim.world import World
 
 def rundata_from_sim(sim: SimRun, name: str, gnss_method: str = "velocity") -> RunData:
     """One drive's frames, truth and odometry increments. `gnss_method` "velocity" (the
-    receiver's Doppler velocity) or "fixes" (the displacement between fixes, the paper's)."""
+    receiver's Doppler velocity), "fixes" (the displacement between fixes, the paper's) or
+    "blend" (GNSS_FIX_WEIGHT of the fixes, the rest velocity)."""
     if gnss_method not in odo.GNSS_METHODS:
         raise ValueError(f"unknown GNSS odometry method {gnss_method!r}; choose from {', '.join(odo.GNSS_METHODS)}")
     f = sim.frames
@@ -23,11 +24,12 @@ def rundata_from_sim(sim: SimRun, name: str, gnss_method: str = "velocity") -> R
     truth = sim.truth.sample(t)
     w, imu, g = sim.wheel, sim.imu, sim.gnss
     k = np.clip(np.searchsorted(g.t_s, t, side="right") - 1, 0, len(g.t_s) - 1)
-    vx, vy = (g.velocity_xy_mps[:, 0], g.velocity_xy_mps[:, 1]) if gnss_method == "velocity" else (None, None)
+    vx, vy = (g.velocity_xy_mps[:, 0], g.velocity_xy_mps[:, 1]) if gnss_method != "fixes" else (None, None)
+    fix_weight = odo.GNSS_FIX_WEIGHT if gnss_method == "blend" else 0.0
     increments = {
         "wheel": odo.wheel_increments(t, w.t_s, w.v_mps, w.yaw_rate_rps),
         "wheel_imu": odo.wheel_imu_increments(t, w.t_s, w.v_mps, imu.t_s, imu.yaw_rad),
-        "gnss": odo.gnss_increments(t, g.t_s, g.x_m, g.y_m, imu.t_s, imu.yaw_rad, vx, vy),
+        "gnss": odo.gnss_increments(t, g.t_s, g.x_m, g.y_m, imu.t_s, imu.yaw_rad, vx, vy, fix_weight),
         "visual": odo.visual_increments(t, f.vo_forward_m, imu.t_s, imu.yaw_rad),
     }
     return RunData(

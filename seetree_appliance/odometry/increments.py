@@ -81,7 +81,13 @@ def wheel_imu_increments(frame_t, wheel_t, v_mps, imu_t, imu_yaw_rad) -> Increme
                       _imu_dheading(frame_t, imu_t, imu_yaw_rad), np.ones(len(frame_t)))
 
 
-GNSS_METHODS = ("velocity", "fixes")
+GNSS_METHODS = ("velocity", "fixes", "blend")
+# "blend": the share of the fixes' displacement in GNSS odometry, the rest from the velocity. The
+# two err independently (the fixes by the offset's walk, the velocity by its slow error), so
+# their inverse-variance mix beats either. `seetree gnss-drift` on the simulated two-receiver
+# drive measured their drift over 30 and 60 s as 0.175 and 0.259 m (fixes) against 0.117 and
+# 0.195 m (velocity): weights 0.31 and 0.36 for the fixes; one third (docs/localization.md).
+GNSS_FIX_WEIGHT = 1.0 / 3.0
 # The longest one epoch's velocity is carried (five 10 Hz epochs). Past it, a receiver that
 # stopped reporting moves nothing, as its repeated last fix would not.
 GNSS_VELOCITY_HOLD_S = 0.5
@@ -117,19 +123,25 @@ def velocity_from_speed_course(speed_mps, course_deg, convergence_rad: float = 0
 
 
 def gnss_increments(frame_t, gnss_t, gnss_x_m, gnss_y_m, imu_t, imu_yaw_rad,
-                    gnss_vx_mps=None, gnss_vy_mps=None) -> Increments:
+                    gnss_vx_mps=None, gnss_vy_mps=None, fix_weight: float = 0.0) -> Increments:
     """Causal: each frame uses the epochs at or before it (no look-ahead). With the receiver's
     velocity (`gnss_vx_mps`, `gnss_vy_mps`, map frame, finite at every epoch) the step is its
-    held integral; without it, the displacement between the latest fixes (the paper's)."""
+    held integral, mixed with `fix_weight` of the fixes' displacement (0: velocity only);
+    without it, the displacement between the latest fixes (the paper's)."""
     frame_t = np.asarray(frame_t, float)
-    if gnss_vx_mps is not None and gnss_vy_mps is not None:
-        dx, dy = held_velocity_displacement(frame_t, gnss_t, gnss_vx_mps, gnss_vy_mps)
-    else:
+    velocity = gnss_vx_mps is not None and gnss_vy_mps is not None
+    if not velocity or fix_weight > 0.0:
         k = np.clip(np.searchsorted(gnss_t, frame_t, side="right") - 1, 0, len(gnss_t) - 1)
         px = np.asarray(gnss_x_m)[k]
         py = np.asarray(gnss_y_m)[k]
         dx = np.concatenate([[0.0], np.diff(px)])
         dy = np.concatenate([[0.0], np.diff(py)])
+    if velocity:
+        vdx, vdy = held_velocity_displacement(frame_t, gnss_t, gnss_vx_mps, gnss_vy_mps)
+        if fix_weight > 0.0:
+            dx, dy = fix_weight * dx + (1.0 - fix_weight) * vdx, fix_weight * dy + (1.0 - fix_weight) * vdy
+        else:
+            dx, dy = vdx, vdy
     yaw = np.unwrap(np.interp(frame_t, imu_t, np.unwrap(imu_yaw_rad)))
     # Heading over the step: the mean of the IMU yaw at its two ends.
     mid = np.concatenate([[yaw[0]], 0.5 * (yaw[1:] + yaw[:-1])])
