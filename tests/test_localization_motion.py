@@ -74,6 +74,9 @@ def test_gnss_velocity_odometry_ignores_the_fixes_offset_and_is_held_at_most_hal
                               np.full_like(gt, 0.4), np.zeros_like(gt))
     assert fixes.distance_m.sum() == pytest.approx(4.5, abs=1e-9)
     assert vel.distance_m.sum() == pytest.approx(4.0, abs=1e-9)
+    blend = odo.gnss_increments(frame_t, gt, 0.4 * gt + offset, 0 * gt, gt, heading,
+                                np.full_like(gt, 0.4), np.zeros_like(gt), odo.gnss_fix_weight("blend"))
+    assert blend.distance_m.sum() == pytest.approx(4.5 / 3 + 4.0 * 2 / 3, abs=1e-9)
     # A receiver that stops at 2 s: its last velocity carries 0.5 s, then nothing moves.
     stop = gt <= 2.0
     held = odo.gnss_increments(frame_t, gt[stop], None, None, gt, heading,

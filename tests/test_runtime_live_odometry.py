@@ -19,11 +19,11 @@ def drive():
     world = World.from_map(block_map(n_rows=4, trees_per_row=30), SimConfig.default(), np.random.default_rng(1))
     traj = standard_turns(world, 1, np.random.default_rng(2))[0]  # a headland turn: heading changes a lot
     sim = simulate_run(world, traj, world.config, np.random.default_rng(3))
-    return sim, rundata_from_sim(sim, "turn"), rundata_from_sim(sim, "turn", gnss_method="fixes")
+    return sim, {m: rundata_from_sim(sim, "turn", gnss_method=m) for m in ("velocity", "fixes", "blend")}
 
 
-def _live(sim, gnss_velocity: bool = True) -> LiveOdometry:
-    odo = LiveOdometry(history_s=1e9)
+def _live(sim, gnss_velocity: bool = True, gnss_method: str = "velocity") -> LiveOdometry:
+    odo = LiveOdometry(history_s=1e9, gnss_method=gnss_method)
     events = ([(t, "w", i) for i, t in enumerate(sim.wheel.t_s)] + [(t, "i", i) for i, t in enumerate(sim.imu.t_s)]
               + [(t, "g", i) for i, t in enumerate(sim.gnss.t_s)])
     for t, kind, i in sorted(events):
@@ -37,13 +37,15 @@ def _live(sim, gnss_velocity: bool = True) -> LiveOdometry:
     return odo
 
 
-@pytest.mark.parametrize("source", ["wheel", "wheel_imu", "gnss", "gnss_fixes"])
+@pytest.mark.parametrize("source", ["wheel", "wheel_imu", "gnss", "gnss_fixes", "gnss_blend"])
 def test_live_increments_match_the_recorded_ones(drive, source):
-    sim, run, run_fixes = drive
-    odo = _live(sim, gnss_velocity=source != "gnss_fixes")
+    sim, runs = drive
+    method = {"gnss_fixes": "fixes", "gnss_blend": "blend"}.get(source, "velocity")
+    odo = _live(sim, gnss_velocity=method != "fixes", gnss_method="blend" if method == "blend" else "velocity")
+    run = runs[method]
     t = run.frame_t_s
-    ref = run_fixes.increments["gnss"] if source == "gnss_fixes" else run.increments[source]
-    source = "gnss" if source == "gnss_fixes" else source
+    source = "gnss" if source.startswith("gnss") else source
+    ref = run.increments[source]
     k = np.arange(5, len(t), 7)
     got = [odo.increment(source, t[i - 1], t[i]) for i in k]
     assert all(g is not None for g in got)
@@ -118,7 +120,7 @@ def test_an_imu_that_stops_does_not_carry_its_noise_into_the_heading():
 
 
 def test_gnss_uses_the_receivers_velocity_only_where_every_epoch_has_one():
-    odo = LiveOdometry()
+    odo = LiveOdometry(gnss_method="velocity")
     for t in np.arange(0, 3.01, 0.01):
         odo.add_imu(t, 0.0)
     for k, t in enumerate(np.arange(0.0, 3.01, 0.1)):
@@ -130,3 +132,15 @@ def test_gnss_uses_the_receivers_velocity_only_where_every_epoch_has_one():
     assert odo.increment("gnss", 1.7, 2.2).distance_m == pytest.approx(0.2, abs=1e-9)
     # the receiver stops reporting after 3.0 s: its velocity is carried 0.5 s, then nothing moves
     assert odo.increment("gnss", 2.95, 4.0).distance_m == pytest.approx(0.4 * 0.55, abs=1e-9)
+
+
+def test_the_gnss_blend_mixes_a_third_of_the_fixes_into_the_velocity():
+    odo = LiveOdometry(gnss_method="blend")
+    for t in np.arange(0, 3.01, 0.01):
+        odo.add_imu(t, 0.0)
+    for t in np.arange(0.0, 3.01, 0.1):
+        odo.add_gnss(t, 0.5 * t, 0.0, 0.4, 0.0)  # fixes 0.5 m/s, velocity 0.4 m/s
+    # between frames at 0.25 and 1.25 s: the fixes of 0.2 and 1.2 s moved 0.5 m, the velocity 0.4 m
+    assert odo.increment("gnss", 0.25, 1.25).distance_m == pytest.approx(0.5 / 3 + 0.4 * 2 / 3, abs=1e-9)
+    with pytest.raises(ValueError, match="unknown GNSS odometry method 'doppler'"):
+        LiveOdometry(gnss_method="doppler")

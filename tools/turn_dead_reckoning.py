@@ -1,16 +1,16 @@
 """How far pure dead reckoning ends from the truth at the end of each evaluation turn.
 
     python tools/turn_dead_reckoning.py --map maps/untuned_orchard.geojson --seed 7 \
-        --odometry wheel_imu,gnss --back-m 10,20 --gnss-odometry velocity,fixes
+        --odometry wheel_imu,gnss --back-m 10,20 --gnss-odometry blend,velocity,fixes
 
 For every turn drive of `seetree eval` (the same drives: same map, seed and default counts),
 each odometry source's increments are integrated from the true pose `back_m` metres of travel
 before the end of the drive, and the distance from the truth at the end is printed, with the
 trunk detections seen over that stretch. Where a source's dead reckoning alone ends more than
 0.5 m off over a stretch with nothing in view, no filter on that source can pass the turn:
-this separates the filter's failures from the sensors'. `--gnss-odometry velocity,fixes` prints
-GNSS odometry both ways: from the receiver's velocity (column `gnss`) and from the displacement
-between fixes (column `gnss_fixes`, the paper's).
+this separates the filter's failures from the sensors'. `--gnss-odometry blend,velocity,fixes`
+prints GNSS odometry each way: the default method's column is `gnss` (the blend of the
+receiver's velocity and fixes), the others `gnss_velocity` and `gnss_fixes` (the paper's).
 """
 
 from __future__ import annotations
@@ -63,12 +63,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--odometry", default="wheel_imu,gnss")
     ap.add_argument("--back-m", default="10,20", help="stretches before the end, metres (comma-separated)")
-    ap.add_argument("--gnss-odometry", default="velocity",
+    ap.add_argument("--gnss-odometry", default=None,
                     help="velocity, fixes, blend, or a comma-separated list: the GNSS odometry's motion "
-                         "(as seetree eval)")
+                         "(as seetree eval; default its default)")
     args = ap.parse_args(argv)
     from seetree_appliance.evaluation import ODOMETRY_ORDER, setup
-    from seetree_appliance.odometry.increments import GNSS_METHODS
+    from seetree_appliance.odometry.increments import GNSS_DEFAULT_METHOD, GNSS_METHODS
 
     sources = tuple(s.strip() for s in args.odometry.split(",") if s.strip())
     bad = [s for s in sources if s not in ODOMETRY_ORDER]
@@ -81,21 +81,21 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"turn_dead_reckoning: --back-m {args.back_m!r} is not a list of metres (e.g. 10,20)")
     if not backs or any(not b > 0 for b in backs):
         raise SystemExit("turn_dead_reckoning: every --back-m must be > 0")
-    methods = [m.strip() for m in args.gnss_odometry.split(",") if m.strip()]
+    methods = [m.strip() for m in (args.gnss_odometry or GNSS_DEFAULT_METHOD).split(",") if m.strip()]
     if not methods or any(m not in GNSS_METHODS for m in methods):
         raise SystemExit(f"turn_dead_reckoning: --gnss-odometry {args.gnss_odometry!r}: choose from "
                          f"{', '.join(GNSS_METHODS)} (comma-separated)")
     ev = setup.simulated(args.map, args.seed, 40, 20, 43, 12, sources, ("turns",), world_map_path=args.world_map,
                          gnss_method=methods[0])
     if "gnss" in sources:  # one column per GNSS method: "gnss" (velocity) and "gnss_fixes"
-        named = {m: ("gnss" if m == "velocity" else f"gnss_{m}") for m in methods}
+        named = {m: ("gnss" if m == GNSS_DEFAULT_METHOD else f"gnss_{m}") for m in methods}
         others = {m: setup.simulated(args.map, args.seed, 40, 20, 43, 12, sources, ("turns",),
                                      world_map_path=args.world_map, gnss_method=m) for m in methods[1:]}
         for i, run in enumerate(ev.runs):
             incs = dict(run.increments)
             for m in methods:
                 incs[named[m]] = (others[m].runs[i] if m in others else run).increments["gnss"]
-            if "velocity" not in methods:
+            if GNSS_DEFAULT_METHOD not in methods:
                 del incs["gnss"]
             ev.runs[i] = _with_increments(run, incs)
         at = sources.index("gnss")

@@ -28,9 +28,11 @@ def register(subparsers) -> None:
                         "built by `seetree map build`); trials are scored on poses, so the ids may differ")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated world, drives and trials")
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
-    p.add_argument("--gnss-odometry", default="velocity", choices=("velocity", "fixes", "blend"),
-                   help="the GNSS odometry's motion: the receiver's velocity (default), the displacement "
-                        "between fixes (the paper's), or a blend of the two (one third fixes)")
+    from seetree_appliance.odometry.increments import GNSS_DEFAULT_METHOD, GNSS_METHODS
+
+    p.add_argument("--gnss-odometry", default=GNSS_DEFAULT_METHOD, choices=GNSS_METHODS,
+                   help=f"the GNSS odometry's motion: the receiver's velocity, the displacement between fixes "
+                        f"(the paper's), or a blend of the two (one third fixes); default {GNSS_DEFAULT_METHOD}")
     p.add_argument("--sim-config", help="TOML overriding the simulator's noise (see `seetree sim defaults`)")
     p.add_argument("--json", help="write the results JSON here")
     p.add_argument("--markdown", help="write the tables (Markdown) here")

@@ -299,7 +299,8 @@ def rundata_from_recording(path: str | Path, orchard_map, *, session: str | None
                 conv = frame.grid_convergence_rad(float(fixes[0].lon_deg), float(fixes[0].lat_deg))
                 vx, vy = odo.velocity_from_speed_course([f.speed_mps for f in fixes],
                                                         [f.course_deg for f in fixes], conv)
-            increments["gnss"] = odo.gnss_increments(t, gt, gx, gy, it, iy, vx, vy)
+            increments["gnss"] = odo.gnss_increments(t, gt, gx, gy, it, iy, vx, vy,
+                                                     odo.gnss_fix_weight(odo.GNSS_DEFAULT_METHOD))
     if have_imu and np.isfinite(vo[1:]).any():
         increments["visual"] = odo.visual_increments(t, vo, it, iy)
     if not increments:

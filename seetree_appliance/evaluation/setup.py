@@ -26,7 +26,7 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
               odometry: tuple[str, ...], scenarios: tuple[str, ...], sim_config_path: str | None = None,
               progress_factory=None, perception=None, workers: int | None = None,
               render_cache: str | None = None, world_map_path: str | None = None,
-              gnss_method: str = "velocity") -> EvaluationSetup:
+              gnss_method: str | None = None) -> EvaluationSetup:
     """Simulate the drives behind a map and lay out the paper's trials on them.
 
     `progress_factory(total, desc)`, when given, returns a context manager with `update(n)`.
@@ -35,8 +35,12 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
     `world_map_path`, when given, is the truth: the world is that map exactly (no simulated
     mapping error), while the filter localizes in `map_path` (e.g. a map built from a drive,
     whose ids differ; trials are scored on poses only), taken into the world map's frame.
-    `gnss_method`: the GNSS odometry's motion, "velocity" (the receiver's) or "fixes" (the paper's).
+    `gnss_method`: the GNSS odometry's motion, "velocity" (the receiver's), "fixes" (the paper's)
+    or "blend"; None: odometry.increments.GNSS_DEFAULT_METHOD.
     """
+    from seetree_appliance.odometry.increments import GNSS_DEFAULT_METHOD
+
+    gnss_method = gnss_method or GNSS_DEFAULT_METHOD
     from dataclasses import replace
 
     from seetree_appliance.evaluation.simulated import simulate_drives
@@ -69,7 +73,7 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
     title = f"simulated on {map_path}, seed {seed}"
     if world_map_path is not None:
         title = f"filter on {map_path}, world simulated from {world_map_path} (no added mapping error), seed {seed}"
-    if gnss_method != "velocity" and "gnss" in odometry:
+    if gnss_method != GNSS_DEFAULT_METHOD and "gnss" in odometry:
         title += f", GNSS odometry from {gnss_method}"
     if perception is not None:
         from seetree_appliance.evaluation.rendered import render_observations

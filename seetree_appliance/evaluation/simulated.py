@@ -13,7 +13,7 @@ from seetree_appliance.sim.trajectory import TURN, standard_traversals, standard
 from seetree_appliance.sim.world import World
 
 
-def rundata_from_sim(sim: SimRun, name: str, gnss_method: str = "velocity") -> RunData:
+def rundata_from_sim(sim: SimRun, name: str, gnss_method: str = odo.GNSS_DEFAULT_METHOD) -> RunData:
     """One drive's frames, truth and odometry increments. `gnss_method` "velocity" (the
     receiver's Doppler velocity), "fixes" (the displacement between fixes, the paper's) or
     "blend" (GNSS_FIX_WEIGHT of the fixes, the rest velocity)."""
@@ -25,7 +25,7 @@ def rundata_from_sim(sim: SimRun, name: str, gnss_method: str = "velocity") -> R
     w, imu, g = sim.wheel, sim.imu, sim.gnss
     k = np.clip(np.searchsorted(g.t_s, t, side="right") - 1, 0, len(g.t_s) - 1)
     vx, vy = (g.velocity_xy_mps[:, 0], g.velocity_xy_mps[:, 1]) if gnss_method != "fixes" else (None, None)
-    fix_weight = odo.GNSS_FIX_WEIGHT if gnss_method == "blend" else 0.0
+    fix_weight = odo.gnss_fix_weight(gnss_method) if gnss_method != "fixes" else 0.0
     increments = {
         "wheel": odo.wheel_increments(t, w.t_s, w.v_mps, w.yaw_rate_rps),
         "wheel_imu": odo.wheel_imu_increments(t, w.t_s, w.v_mps, imu.t_s, imu.yaw_rad),
@@ -46,7 +46,7 @@ def rundata_from_sim(sim: SimRun, name: str, gnss_method: str = "velocity") -> R
 def simulate_drives(orchard_map: OrchardMap, config: SimConfig | None = None, seed: int = 0,
                     traversals: int = 12, turns: int = 43, progress=None,
                     with_traversals: bool = True,
-                    gnss_method: str = "velocity") -> tuple[World, list[RunData], list[SimRun]]:
+                    gnss_method: str = odo.GNSS_DEFAULT_METHOD) -> tuple[World, list[RunData], list[SimRun]]:
     """The world behind the map and its drives: `traversals` full rows, then `turns` turns.
 
     `with_traversals=False` leaves the traversals out but keeps each turn's sensor noise the

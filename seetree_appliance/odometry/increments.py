@@ -7,11 +7,13 @@ frames. Four sources, as in the paper:
 - `wheel`: wheel speed and wheel yaw rate;
 - `wheel_imu`: wheel speed, with the IMU's heading change replacing the wheel yaw;
 - `gnss`: the (uncorrected) receiver's motion projected on the IMU heading, keeping only the
-  along-heading component to reject jitter, with the IMU's heading change. The motion is its
-  velocity (Doppler: RMC/VTG speed and course) integrated over the step where every epoch has
-  one, else the displacement between fixes, as in the paper. The fixes carry the receiver's
-  slowly drifting offset, tenths of a metre over a minute; its velocity does not
-  (docs/localization.md, "GNSS odometry from the receiver's velocity");
+  along-heading component to reject jitter, with the IMU's heading change. Where every epoch
+  of the step has a velocity (Doppler: RMC/VTG speed and course), the motion is two thirds its
+  integral and one third the displacement between fixes ("blend", the default); else the
+  displacement between fixes, as in the paper. The fixes carry the receiver's slowly drifting
+  offset, its velocity a slow error of its own; the two are independent, so the mix drifts
+  less than either (docs/localization.md, "GNSS odometry from the receiver's velocity and
+  fixes");
 - `visual`: visual-odometry forward translation with the IMU's heading change.
 """
 
@@ -88,6 +90,14 @@ GNSS_METHODS = ("velocity", "fixes", "blend")
 # drive measured their drift over 30 and 60 s as 0.175 and 0.259 m (fixes) against 0.117 and
 # 0.195 m (velocity): weights 0.31 and 0.36 for the fixes; one third (docs/localization.md).
 GNSS_FIX_WEIGHT = 1.0 / 3.0
+GNSS_DEFAULT_METHOD = "blend"  # what the live owner and `seetree eval` use unless told
+
+
+def gnss_fix_weight(method: str) -> float:
+    """The fixes' share of GNSS odometry where the receiver reports a velocity."""
+    if method not in GNSS_METHODS:
+        raise ValueError(f"unknown GNSS odometry method {method!r}; choose from {', '.join(GNSS_METHODS)}")
+    return {"velocity": 0.0, "fixes": 1.0, "blend": GNSS_FIX_WEIGHT}[method]
 # The longest one epoch's velocity is carried (five 10 Hz epochs). Past it, a receiver that
 # stopped reporting moves nothing, as its repeated last fix would not.
 GNSS_VELOCITY_HOLD_S = 0.5

@@ -10,7 +10,8 @@ change between t0 and t1 for one of the four sources, as `odometry.increments` d
 - `gnss`: the receiver's motion over [t0, t1] projected on the mean IMU heading (the
   along-heading component only, rejecting jitter), heading change from the IMU. The motion is
   the receiver's velocity (RMC/VTG speed and course), each epoch's held until the next for at
-  most GNSS_VELOCITY_HOLD_S, where every epoch in the interval has one; else the displacement
+  most GNSS_VELOCITY_HOLD_S, where every epoch in the interval has one (mixed with
+  `gnss_fix_weight` of the fixes' displacement: `gnss_method` "blend"); else the displacement
   between the latest fixes at t0 and t1;
 - `visual`: the visual-odometry steps of the frames in (t0, t1], heading change from the IMU.
 
@@ -25,7 +26,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from seetree_appliance.odometry.increments import GNSS_VELOCITY_HOLD_S, ODOMETRY_SOURCES
+from seetree_appliance.odometry.increments import (
+    GNSS_DEFAULT_METHOD,
+    GNSS_VELOCITY_HOLD_S,
+    ODOMETRY_SOURCES,
+    gnss_fix_weight,
+)
 
 USES_IMU = {"wheel": False, "wheel_imu": True, "gnss": True, "visual": True}
 # The longest the IMU yaw is carried past its newest sample: three 100 Hz periods. The newest is
@@ -47,8 +53,9 @@ class Increment:
 
 
 class LiveOdometry:
-    def __init__(self, history_s: float = 20.0) -> None:
+    def __init__(self, history_s: float = 20.0, gnss_method: str = GNSS_DEFAULT_METHOD) -> None:
         self.history_s = history_s
+        self.gnss_fix_weight = gnss_fix_weight(gnss_method)  # the fixes' share where there is a velocity
         self._wheel: deque = deque()  # (t, v, w)
         self._imu: deque = deque()  # (t, unwrapped yaw)
         self._gnss: deque = deque()  # (t, x, y, vx or None, vy or None)
@@ -163,7 +170,9 @@ class LiveOdometry:
         if a is None or b is None:
             return None
         epochs = [self._gnss[i] for i in range(a, b + 1)]
-        if all(e[3] is not None for e in epochs):
+        fx, fy = epochs[-1][1] - epochs[0][1], epochs[-1][2] - epochs[0][2]
+        w = self.gnss_fix_weight
+        if w < 1.0 and all(e[3] is not None for e in epochs):
             dx = dy = 0.0
             for j, e in enumerate(epochs):
                 end = epochs[j + 1][0] if j + 1 < len(epochs) else t1
@@ -171,8 +180,8 @@ class LiveOdometry:
                 if hi > lo:
                     dx += e[3] * (hi - lo)
                     dy += e[4] * (hi - lo)
-            return dx, dy
-        return epochs[-1][1] - epochs[0][1], epochs[-1][2] - epochs[0][2]
+            return (w * fx + (1.0 - w) * dx, w * fy + (1.0 - w) * dy) if w > 0.0 else (dx, dy)
+        return fx, fy
 
     def increment(self, source: str, t0: float, t1: float) -> Increment | None:
         if source not in ODOMETRY_SOURCES:
