@@ -294,11 +294,9 @@ def rundata_from_recording(path: str | Path, orchard_map, *, session: str | None
         gx, gy = np.asarray(gx, float).reshape(-1), np.asarray(gy, float).reshape(-1)
         gq = np.array([f.fix_quality for f in fixes], int)
         if have_imu and len(fixes) >= 2:
-            vx = vy = None  # the receiver's velocity where every fix has one (as the live owner)
-            if all(f.speed_mps is not None and f.course_deg is not None for f in fixes):
-                conv = frame.grid_convergence_rad(float(fixes[0].lon_deg), float(fixes[0].lat_deg))
-                vx, vy = odo.velocity_from_speed_course([f.speed_mps for f in fixes],
-                                                        [f.course_deg for f in fixes], conv)
+            vx, vy = odo.fix_velocities(fixes, frame)
+            if not (np.isfinite(vx).all() and np.isfinite(vy).all()):
+                vx = vy = None  # the receiver's velocity only where every fix has one (as the live owner)
             increments["gnss"] = odo.gnss_increments(t, gt, gx, gy, it, iy, vx, vy,
                                                      odo.gnss_fix_weight(odo.GNSS_DEFAULT_METHOD))
     if have_imu and np.isfinite(vo[1:]).any():

@@ -38,15 +38,14 @@ def simulated(map_path: str, seed: int, starts: int, trials: int, turns: int, tr
     `gnss_method`: the GNSS odometry's motion, "velocity" (the receiver's), "fixes" (the paper's)
     or "blend"; None: odometry.increments.GNSS_DEFAULT_METHOD.
     """
-    from seetree_appliance.odometry.increments import GNSS_DEFAULT_METHOD
-
-    gnss_method = gnss_method or GNSS_DEFAULT_METHOD
     from dataclasses import replace
 
     from seetree_appliance.evaluation.simulated import simulate_drives
+    from seetree_appliance.odometry.increments import GNSS_DEFAULT_METHOD
     from seetree_appliance.orchard.geojson_io import load_map
     from seetree_appliance.sim.config import SimConfig, load_sim_config
 
+    gnss_method = gnss_method or GNSS_DEFAULT_METHOD
     orchard_map = load_map(map_path)
     sim_config = load_sim_config(sim_config_path) if sim_config_path else SimConfig.default()
     world_map = orchard_map

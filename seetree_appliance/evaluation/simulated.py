@@ -17,19 +17,17 @@ def rundata_from_sim(sim: SimRun, name: str, gnss_method: str = odo.GNSS_DEFAULT
     """One drive's frames, truth and odometry increments. `gnss_method` "velocity" (the
     receiver's Doppler velocity), "fixes" (the displacement between fixes, the paper's) or
     "blend" (GNSS_FIX_WEIGHT of the fixes, the rest velocity)."""
-    if gnss_method not in odo.GNSS_METHODS:
-        raise ValueError(f"unknown GNSS odometry method {gnss_method!r}; choose from {', '.join(odo.GNSS_METHODS)}")
+    fix_weight = odo.gnss_fix_weight(gnss_method)  # ValueError naming the methods for an unknown one
     f = sim.frames
     t = np.asarray(f.t_s, float)
     truth = sim.truth.sample(t)
     w, imu, g = sim.wheel, sim.imu, sim.gnss
     k = np.clip(np.searchsorted(g.t_s, t, side="right") - 1, 0, len(g.t_s) - 1)
-    vx, vy = (g.velocity_xy_mps[:, 0], g.velocity_xy_mps[:, 1]) if gnss_method != "fixes" else (None, None)
-    fix_weight = odo.gnss_fix_weight(gnss_method) if gnss_method != "fixes" else 0.0
     increments = {
         "wheel": odo.wheel_increments(t, w.t_s, w.v_mps, w.yaw_rate_rps),
         "wheel_imu": odo.wheel_imu_increments(t, w.t_s, w.v_mps, imu.t_s, imu.yaw_rad),
-        "gnss": odo.gnss_increments(t, g.t_s, g.x_m, g.y_m, imu.t_s, imu.yaw_rad, vx, vy, fix_weight),
+        "gnss": odo.gnss_increments(t, g.t_s, g.x_m, g.y_m, imu.t_s, imu.yaw_rad,
+                                    g.velocity_xy_mps[:, 0], g.velocity_xy_mps[:, 1], fix_weight),
         "visual": odo.visual_increments(t, f.vo_forward_m, imu.t_s, imu.yaw_rad),
     }
     return RunData(

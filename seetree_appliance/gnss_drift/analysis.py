@@ -285,13 +285,10 @@ def load_streams(path: str | Path, settings: DriftSettings) -> Streams:
 def _velocities(rows: list, frame: MapFrame) -> np.ndarray:
     """(n, 2) map-frame velocities of fixes from their speed and course, in the order (and with
     the duplicate stamps dropped) of `_unique_sorted`; NaN where speed or course is missing."""
-    from seetree_appliance.odometry.increments import velocity_from_speed_course
+    from seetree_appliance.odometry.increments import fix_velocities
 
     t = np.array([f.receipt_s for f in rows], float)
-    speed = np.array([np.nan if f.speed_mps is None else f.speed_mps for f in rows], float)
-    course = np.array([np.nan if f.course_deg is None else f.course_deg for f in rows], float)
-    conv = frame.grid_convergence_rad(float(rows[0].lon_deg), float(rows[0].lat_deg)) if rows else 0.0
-    vx, vy = velocity_from_speed_course(speed, course, conv)
+    vx, vy = fix_velocities(rows, frame)
     _, v, _ = _unique_sorted(t, np.column_stack([vx, vy]))
     return v
 

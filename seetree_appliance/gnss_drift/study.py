@@ -183,7 +183,7 @@ def odometry_drift(s: Streams, runs: list[Run], horizons_s=ODOMETRY_HORIZONS_S, 
     velocity (speed and course) held between fixes. The truth is the RTK track's displacement
     (`Run.expected_xy_m`). Windows start every `step_s` within a run and end at the fix nearest
     start + horizon (within `match_s`). |error| medians and 95th percentiles, pooled over runs."""
-    from seetree_appliance.odometry.increments import GNSS_VELOCITY_HOLD_S
+    from seetree_appliance.odometry.increments import held_velocity_track
 
     out: dict[str, Any] = {}
     for h_s in horizons_s:
@@ -193,8 +193,7 @@ def odometry_drift(s: Streams, runs: list[Run], horizons_s=ODOMETRY_HORIZONS_S, 
             idx = np.searchsorted(s.tu_s, t)
             raw = s.uncorrected_xy_m[idx]
             vel = s.uncorrected_velocity_xy_mps[idx] if s.uncorrected_velocity_xy_mps.size else np.full_like(raw, np.nan)
-            held = np.minimum(np.diff(t), GNSS_VELOCITY_HOLD_S)[:, None] * vel[:-1]
-            cum = np.vstack([np.zeros((1, 2)), np.cumsum(held, axis=0)])  # NaN from the first fix without one
+            cum = held_velocity_track(t, vel[:, 0], vel[:, 1])  # NaN from the first fix without one
             next_start = t[0]
             for i in range(t.size):
                 if t[i] < next_start:

@@ -98,9 +98,24 @@ def gnss_fix_weight(method: str) -> float:
     if method not in GNSS_METHODS:
         raise ValueError(f"unknown GNSS odometry method {method!r}; choose from {', '.join(GNSS_METHODS)}")
     return {"velocity": 0.0, "fixes": 1.0, "blend": GNSS_FIX_WEIGHT}[method]
+
+
 # The longest one epoch's velocity is carried (five 10 Hz epochs). Past it, a receiver that
 # stopped reporting moves nothing, as its repeated last fix would not.
 GNSS_VELOCITY_HOLD_S = 0.5
+
+
+def held_velocity_track(gnss_t, vx_mps, vy_mps) -> np.ndarray:
+    """(n, 2) map-frame position of the held-velocity integral at each epoch, 0 at the first:
+    each epoch's velocity carried until the next, for at most GNSS_VELOCITY_HOLD_S. NaN from
+    the first epoch after one without a velocity."""
+    gnss_t = np.asarray(gnss_t, float)
+    v = np.column_stack([np.asarray(vx_mps, float), np.asarray(vy_mps, float)])
+    at_epoch = np.zeros((len(gnss_t), 2))
+    if len(gnss_t) > 1:
+        held = np.minimum(np.diff(gnss_t), GNSS_VELOCITY_HOLD_S)
+        at_epoch[1:] = np.cumsum(v[:-1] * held[:, None], axis=0)
+    return at_epoch
 
 
 def held_velocity_displacement(frame_t, gnss_t, vx_mps, vy_mps) -> tuple[np.ndarray, np.ndarray]:
@@ -110,11 +125,7 @@ def held_velocity_displacement(frame_t, gnss_t, vx_mps, vy_mps) -> tuple[np.ndar
     frame_t = np.asarray(frame_t, float)
     gnss_t = np.asarray(gnss_t, float)
     v = np.column_stack([np.asarray(vx_mps, float), np.asarray(vy_mps, float)])
-    # Position of the held-velocity integral at each epoch, then at each frame.
-    at_epoch = np.zeros((len(gnss_t), 2))
-    if len(gnss_t) > 1:
-        held = np.minimum(np.diff(gnss_t), GNSS_VELOCITY_HOLD_S)
-        at_epoch[1:] = np.cumsum(v[:-1] * held[:, None], axis=0)
+    at_epoch = held_velocity_track(gnss_t, vx_mps, vy_mps)
     k = np.searchsorted(gnss_t, frame_t, side="right") - 1
     before = k < 0
     kc = np.clip(k, 0, max(len(gnss_t) - 1, 0))
@@ -124,7 +135,7 @@ def held_velocity_displacement(frame_t, gnss_t, vx_mps, vy_mps) -> tuple[np.ndar
     return d[:, 0], d[:, 1]
 
 
-def velocity_from_speed_course(speed_mps, course_deg, convergence_rad: float = 0.0):
+def velocity_from_speed_course(speed_mps, course_deg, convergence_rad=0.0):
     """Map-frame (vx, vy) from NMEA speed over ground and course (clockwise from true north);
     `convergence_rad` as MapFrame.grid_convergence_rad (true north to grid north, CCW)."""
     h = np.radians(90.0 - np.asarray(course_deg, float)) + convergence_rad
@@ -132,26 +143,40 @@ def velocity_from_speed_course(speed_mps, course_deg, convergence_rad: float = 0
     return v * np.cos(h), v * np.sin(h)
 
 
+def speed_course_from_velocity(vx_mps, vy_mps, convergence_rad=0.0):
+    """The inverse of `velocity_from_speed_course`: (speed over ground, course in [0, 360) deg
+    clockwise from true north) of a map-frame velocity."""
+    vx, vy = np.asarray(vx_mps, float), np.asarray(vy_mps, float)
+    return np.hypot(vx, vy), (90.0 - np.degrees(np.arctan2(vy, vx) - convergence_rad)) % 360.0
+
+
+def fix_velocities(fixes, frame) -> tuple[np.ndarray, np.ndarray]:
+    """Map-frame (vx, vy) of GNSS fixes (sensors.samples.GnssFix) from their speed and course,
+    with `frame`'s grid convergence at the first fix (one value serves a block); NaN where a
+    fix has no speed or course."""
+    speed = np.array([np.nan if f.speed_mps is None else f.speed_mps for f in fixes], float)
+    course = np.array([np.nan if f.course_deg is None else f.course_deg for f in fixes], float)
+    conv = frame.grid_convergence_rad(float(fixes[0].lon_deg), float(fixes[0].lat_deg)) if len(fixes) else 0.0
+    return velocity_from_speed_course(speed, course, conv)
+
+
 def gnss_increments(frame_t, gnss_t, gnss_x_m, gnss_y_m, imu_t, imu_yaw_rad,
                     gnss_vx_mps=None, gnss_vy_mps=None, fix_weight: float = 0.0) -> Increments:
     """Causal: each frame uses the epochs at or before it (no look-ahead). With the receiver's
     velocity (`gnss_vx_mps`, `gnss_vy_mps`, map frame, finite at every epoch) the step is its
-    held integral, mixed with `fix_weight` of the fixes' displacement (0: velocity only);
-    without it, the displacement between the latest fixes (the paper's)."""
+    held integral, mixed with `fix_weight` of the fixes' displacement (0: velocity only, 1:
+    fixes only, as `gnss_fix_weight`); without it, the displacement between the latest fixes
+    (the paper's)."""
     frame_t = np.asarray(frame_t, float)
-    velocity = gnss_vx_mps is not None and gnss_vy_mps is not None
-    if not velocity or fix_weight > 0.0:
+    w = fix_weight if gnss_vx_mps is not None and gnss_vy_mps is not None else 1.0
+    dx = dy = 0.0
+    if w > 0.0:
         k = np.clip(np.searchsorted(gnss_t, frame_t, side="right") - 1, 0, len(gnss_t) - 1)
-        px = np.asarray(gnss_x_m)[k]
-        py = np.asarray(gnss_y_m)[k]
-        dx = np.concatenate([[0.0], np.diff(px)])
-        dy = np.concatenate([[0.0], np.diff(py)])
-    if velocity:
+        dx = w * np.concatenate([[0.0], np.diff(np.asarray(gnss_x_m)[k])])
+        dy = w * np.concatenate([[0.0], np.diff(np.asarray(gnss_y_m)[k])])
+    if w < 1.0:
         vdx, vdy = held_velocity_displacement(frame_t, gnss_t, gnss_vx_mps, gnss_vy_mps)
-        if fix_weight > 0.0:
-            dx, dy = fix_weight * dx + (1.0 - fix_weight) * vdx, fix_weight * dy + (1.0 - fix_weight) * vdy
-        else:
-            dx, dy = vdx, vdy
+        dx, dy = dx + (1.0 - w) * vdx, dy + (1.0 - w) * vdy
     yaw = np.unwrap(np.interp(frame_t, imu_t, np.unwrap(imu_yaw_rad)))
     # Heading over the step: the mean of the IMU yaw at its two ends.
     mid = np.concatenate([[yaw[0]], 0.5 * (yaw[1:] + yaw[:-1])])

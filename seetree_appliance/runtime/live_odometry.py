@@ -180,7 +180,7 @@ class LiveOdometry:
                 if hi > lo:
                     dx += e[3] * (hi - lo)
                     dy += e[4] * (hi - lo)
-            return (w * fx + (1.0 - w) * dx, w * fy + (1.0 - w) * dy) if w > 0.0 else (dx, dy)
+            return w * fx + (1.0 - w) * dx, w * fy + (1.0 - w) * dy
         return fx, fy
 
     def increment(self, source: str, t0: float, t1: float) -> Increment | None:

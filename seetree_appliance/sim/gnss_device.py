@@ -20,8 +20,9 @@ CFG_MSGOUT_NMEA_ID_*_<interface> rate (default GGA, RMC, VTG, GST every epoch; t
 Latitude/longitude carry 7 decimals of minutes (CFG_NMEA_HIGHPREC on, as `seetree flash
 gnss` sets it; 5 decimals when a host turns it off). Speed and course are the receiver's
 simulated (Doppler) velocity, `run.gnss.velocity_xy_mps` (speed over ground; course clockwise
-from true north, with the map grid's convergence removed numerically). Altitude, satellites and HDOP are constants. Without a run the device
-reports "no fix" epochs forever (quality 0, RMC status V), like a receiver indoors.
+from true north, with the map grid's convergence removed numerically). Altitude, satellites
+and HDOP are constants. Without a run the device reports "no fix" epochs forever (quality 0,
+RMC status V), like a receiver indoors.
 
 Input. UBX frames written by the host are decoded with pyubx2 (UBXReader.parse, checksum
 checked). CFG-VALSET is applied to the layers it names (RAM: at once, e.g. a new measurement
@@ -68,6 +69,7 @@ from typing import Any
 
 import numpy as np
 
+from seetree_appliance.odometry.increments import speed_course_from_velocity
 from seetree_appliance.sensors.ubx_config import UBX_ERRORS
 
 SENT_KEEP_EPOCHS = 600  # a minute of epochs at 10 Hz
@@ -187,12 +189,12 @@ def epochs_from_run(run, *, start_s: float = 0.0, end_s: float | None = None, al
     idx = np.flatnonzero(keep)
     t = g.t_s[idx]
     vel = g.velocity_xy_mps[idx]
-    speed = np.hypot(vel[:, 0], vel[:, 1])
     lon, lat = g.lon_deg[idx], g.lat_deg[idx]
     x0, y0 = frame.to_xy(lon, lat)
     x1, y1 = frame.to_xy(lon, lat + 1e-5)
-    north_grid_az = np.degrees(np.arctan2(np.asarray(x1) - x0, np.asarray(y1) - y0))  # CW from grid north
-    course = (90.0 - np.degrees(np.arctan2(vel[:, 1], vel[:, 0])) - north_grid_az) % 360.0
+    # true north's azimuth clockwise from grid north, measured at each fix: minus the convergence
+    north_grid_az_rad = np.arctan2(np.asarray(x1) - x0, np.asarray(y1) - y0)
+    speed, course = speed_course_from_velocity(vel[:, 0], vel[:, 1], -north_grid_az_rad)
     sd = math.hypot(cfg.offset_sd_m, cfg.noise_sd_m)
     t_ms = np.round(t * 1000.0).astype(np.int64)
     epochs = [SimEpoch(int(t_ms[i]), int(idx[i]), start_utc + _dt.timedelta(milliseconds=int(t_ms[i])),

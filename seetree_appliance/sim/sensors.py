@@ -124,6 +124,17 @@ def ou_process(t_s: np.ndarray, sd: float, tau_s: float, rng: np.random.Generato
     return out
 
 
+def antenna_velocity_xy(truth: dict, lever_x_m: float, lever_y_m: float) -> np.ndarray:
+    """(n, 2) map-frame velocity of an antenna at (lever_x_m forward, lever_y_m left) on the
+    vehicle: the vehicle's, plus the yaw rate's sweep of the lever arm. `truth` as
+    Trajectory.sample gives it."""
+    c, s = np.cos(truth["heading_rad"]), np.sin(truth["heading_rad"])
+    v, w = truth["v_mps"], truth["yaw_rate_rps"]
+    arm_x = c * lever_x_m - s * lever_y_m
+    arm_y = s * lever_x_m + c * lever_y_m
+    return np.column_stack([v * c - w * arm_y, v * s + w * arm_x])
+
+
 def simulate_gnss(traj: Trajectory, world: World, cfg: GnssConfig, rng: np.random.Generator) -> GnssFixes:
     t = sample_times(traj, cfg.rate_hz)
     truth = traj.sample(t)
@@ -133,11 +144,7 @@ def simulate_gnss(traj: Trajectory, world: World, cfg: GnssConfig, rng: np.rando
     offset = ou_process(t, cfg.offset_sd_m, cfg.offset_correlation_time_s, rng)
     xy = ant + offset + rng.normal(0.0, cfg.noise_sd_m, ant.shape)
     lon, lat = world.frame.to_lonlat(xy[:, 0], xy[:, 1])
-    # The antenna's velocity: the vehicle's, plus the yaw rate's sweep of the antenna lever arm.
-    v, w = truth["v_mps"], truth["yaw_rate_rps"]
-    lever_x = c * cfg.antenna_x_m - s * cfg.antenna_y_m
-    lever_y = s * cfg.antenna_x_m + c * cfg.antenna_y_m
-    ant_v = np.column_stack([v * c - w * lever_y, v * s + w * lever_x])
+    ant_v = antenna_velocity_xy(truth, cfg.antenna_x_m, cfg.antenna_y_m)
     # Its own child stream, so the position errors above stay what they were before velocity existed.
     r_vel = rng.spawn(1)[0]
     vel = (ant_v + ou_process(t, cfg.velocity_bias_sd_mps, cfg.velocity_bias_correlation_time_s, r_vel)

@@ -43,7 +43,8 @@ from seetree_appliance.errors import DataError
 from seetree_appliance.orchard.model import OrchardMap
 from seetree_appliance.sensors.samples import GnssFix, Orientation
 from seetree_appliance.sim.config import SimConfig
-from seetree_appliance.sim.sensors import ou_process, simulate_imu
+from seetree_appliance.odometry.increments import speed_course_from_velocity
+from seetree_appliance.sim.sensors import antenna_velocity_xy, ou_process, simulate_imu
 from seetree_appliance.sim.trajectory import Trajectory, standard_traversals
 from seetree_appliance.sim.world import World
 
@@ -179,7 +180,7 @@ def simulate_samples(orchard_map: OrchardMap, drive: TwoReceiverDrive, sim_confi
         tr = traj.sample(tu_k - s0)
         offset = offset_all[np.searchsorted(t_all, tu_k)]
         xy = _antenna(tr, drive.uncorrected_antenna_xy_m) + offset + r_noise.normal(0.0, gcfg.noise_sd_m, offset.shape)
-        velocity = (_antenna_velocity(tr, drive.uncorrected_antenna_xy_m)
+        velocity = (antenna_velocity_xy(tr, *drive.uncorrected_antenna_xy_m)
                     + velocity_error_all[np.searchsorted(t_all, tu_k)])
         if convergence_rad is None:
             lon0, lat0 = orchard_map.frame.to_lonlat(xy[0, 0], xy[0, 1])
@@ -228,14 +229,6 @@ def simulate_samples(orchard_map: OrchardMap, drive: TwoReceiverDrive, sim_confi
     return samples, truth
 
 
-def _antenna_velocity(truth: dict, lever_xy: tuple[float, float]) -> np.ndarray:
-    """The antenna's map-frame velocity: the vehicle's plus the yaw rate's sweep of the lever arm."""
-    c, s = np.cos(truth["heading_rad"]), np.sin(truth["heading_rad"])
-    lx, ly = lever_xy
-    v, w = truth["v_mps"], truth["yaw_rate_rps"]
-    return np.column_stack([v * c - w * (s * lx + c * ly), v * s + w * (c * lx - s * ly)])
-
-
 def _fixes(orchard_map: OrchardMap, t_s: np.ndarray, xy: np.ndarray, quality: int, satellites: int, hdop: float,
            sd_m: float | None, receiver: str, velocity_xy_mps: np.ndarray | None = None,
            convergence_rad: float = 0.0) -> list[GnssFix]:
@@ -244,9 +237,9 @@ def _fixes(orchard_map: OrchardMap, t_s: np.ndarray, xy: np.ndarray, quality: in
     n = len(t_s)
     speed, course = [None] * n, [None] * n
     if velocity_xy_mps is not None:  # as RMC reports them: speed over ground, course clockwise from true north
-        speed = [round(float(v), 4) for v in np.hypot(velocity_xy_mps[:, 0], velocity_xy_mps[:, 1])]
-        course = [round(float(c), 2) for c in (90.0 - np.degrees(np.arctan2(velocity_xy_mps[:, 1], velocity_xy_mps[:, 0])
-                                                                  - convergence_rad)) % 360.0]
+        sog, cog = speed_course_from_velocity(velocity_xy_mps[:, 0], velocity_xy_mps[:, 1], convergence_rad)
+        speed = [round(float(v), 4) for v in sog]
+        course = [round(float(c), 2) for c in cog]
     return [GnssFix(RECEIPT_T0_S + float(t) + GNSS_LATENCY_S, round(float(d), 3), float(la), float(lo), None,
                     quality, satellites, hdop, sp, co, sd_m, sd_m, START_DATE_UTC, receiver)
             for t, d, la, lo, sp, co in zip(t_s, sod, np.atleast_1d(lat), np.atleast_1d(lon), speed, course)]
